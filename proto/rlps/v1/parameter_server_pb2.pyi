@@ -1,0 +1,238 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Limits(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    LIMITS_UNSPECIFIED: _ClassVar[Limits]
+    CHUNK_LIMIT: _ClassVar[Limits]
+
+class DType(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    DTYPE_UNSPECIFIED: _ClassVar[DType]
+    FLOAT32: _ClassVar[DType]
+    FLOAT64: _ClassVar[DType]
+    FLOAT16: _ClassVar[DType]
+    BFLOAT16: _ClassVar[DType]
+
+class TensorRole(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    PARAMETER: _ClassVar[TensorRole]
+    STATISTIC: _ClassVar[TensorRole]
+
+class UpdateKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    UPDATE_KIND_UNSPECIFIED: _ClassVar[UpdateKind]
+    GRADIENT: _ClassVar[UpdateKind]
+    PARAMETERS: _ClassVar[UpdateKind]
+    INITIAL: _ClassVar[UpdateKind]
+LIMITS_UNSPECIFIED: Limits
+CHUNK_LIMIT: Limits
+DTYPE_UNSPECIFIED: DType
+FLOAT32: DType
+FLOAT64: DType
+FLOAT16: DType
+BFLOAT16: DType
+PARAMETER: TensorRole
+STATISTIC: TensorRole
+UPDATE_KIND_UNSPECIFIED: UpdateKind
+GRADIENT: UpdateKind
+PARAMETERS: UpdateKind
+INITIAL: UpdateKind
+
+class TensorSpec(_message.Message):
+    __slots__ = ("name", "dtype", "shape", "role")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    DTYPE_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
+    ROLE_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    dtype: DType
+    shape: _containers.RepeatedScalarFieldContainer[int]
+    role: TensorRole
+    def __init__(self, name: _Optional[str] = ..., dtype: _Optional[_Union[DType, str]] = ..., shape: _Optional[_Iterable[int]] = ..., role: _Optional[_Union[TensorRole, str]] = ...) -> None: ...
+
+class JoinRequest(_message.Message):
+    __slots__ = ("name", "tensors")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    TENSORS_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
+    def __init__(self, name: _Optional[str] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ...) -> None: ...
+
+class RunSettings(_message.Message):
+    __slots__ = ("barrier_size", "min_workers", "barrier_timeout_seconds", "aggregator", "h", "update_kind", "optimizer", "learning_rate", "seed", "mode")
+    BARRIER_SIZE_FIELD_NUMBER: _ClassVar[int]
+    MIN_WORKERS_FIELD_NUMBER: _ClassVar[int]
+    BARRIER_TIMEOUT_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    AGGREGATOR_FIELD_NUMBER: _ClassVar[int]
+    H_FIELD_NUMBER: _ClassVar[int]
+    UPDATE_KIND_FIELD_NUMBER: _ClassVar[int]
+    OPTIMIZER_FIELD_NUMBER: _ClassVar[int]
+    LEARNING_RATE_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    barrier_size: int
+    min_workers: int
+    barrier_timeout_seconds: float
+    aggregator: str
+    h: float
+    update_kind: UpdateKind
+    optimizer: str
+    learning_rate: float
+    seed: int
+    mode: str
+    def __init__(self, barrier_size: _Optional[int] = ..., min_workers: _Optional[int] = ..., barrier_timeout_seconds: _Optional[float] = ..., aggregator: _Optional[str] = ..., h: _Optional[float] = ..., update_kind: _Optional[_Union[UpdateKind, str]] = ..., optimizer: _Optional[str] = ..., learning_rate: _Optional[float] = ..., seed: _Optional[int] = ..., mode: _Optional[str] = ...) -> None: ...
+
+class JoinResponse(_message.Message):
+    __slots__ = ("worker_id", "worker_index", "settings", "tensors", "needs_initial_weights", "version")
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    WORKER_INDEX_FIELD_NUMBER: _ClassVar[int]
+    SETTINGS_FIELD_NUMBER: _ClassVar[int]
+    TENSORS_FIELD_NUMBER: _ClassVar[int]
+    NEEDS_INITIAL_WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    worker_id: str
+    worker_index: int
+    settings: RunSettings
+    tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
+    needs_initial_weights: bool
+    version: int
+    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., needs_initial_weights: _Optional[bool] = ..., version: _Optional[int] = ...) -> None: ...
+
+class LeaveRequest(_message.Message):
+    __slots__ = ("worker_id",)
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    worker_id: str
+    def __init__(self, worker_id: _Optional[str] = ...) -> None: ...
+
+class LeaveResponse(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class PushHeader(_message.Message):
+    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps")
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
+    LOSS_FIELD_NUMBER: _ClassVar[int]
+    NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    TENSORS_FIELD_NUMBER: _ClassVar[int]
+    ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
+    worker_id: str
+    version: int
+    reward: float
+    loss: float
+    num_samples: int
+    kind: UpdateKind
+    tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
+    env_steps: int
+    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ...) -> None: ...
+
+class PushChunk(_message.Message):
+    __slots__ = ("header", "data")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    header: PushHeader
+    data: bytes
+    def __init__(self, header: _Optional[_Union[PushHeader, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class PushResponse(_message.Message):
+    __slots__ = ("round", "next_version", "duplicate")
+    ROUND_FIELD_NUMBER: _ClassVar[int]
+    NEXT_VERSION_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    round: int
+    next_version: int
+    duplicate: bool
+    def __init__(self, round: _Optional[int] = ..., next_version: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
+
+class PullRequest(_message.Message):
+    __slots__ = ("worker_id", "min_version")
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    MIN_VERSION_FIELD_NUMBER: _ClassVar[int]
+    worker_id: str
+    min_version: int
+    def __init__(self, worker_id: _Optional[str] = ..., min_version: _Optional[int] = ...) -> None: ...
+
+class PullHeader(_message.Message):
+    __slots__ = ("version", "tensors", "total_bytes")
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    TENSORS_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
+    version: int
+    tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
+    total_bytes: int
+    def __init__(self, version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., total_bytes: _Optional[int] = ...) -> None: ...
+
+class PullChunk(_message.Message):
+    __slots__ = ("header", "data")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    header: PullHeader
+    data: bytes
+    def __init__(self, header: _Optional[_Union[PullHeader, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class StatusRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class WorkerWeight(_message.Message):
+    __slots__ = ("worker_id", "worker_index", "weight", "reward", "loss", "num_samples")
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    WORKER_INDEX_FIELD_NUMBER: _ClassVar[int]
+    WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
+    LOSS_FIELD_NUMBER: _ClassVar[int]
+    NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    worker_id: str
+    worker_index: int
+    weight: float
+    reward: float
+    loss: float
+    num_samples: int
+    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., weight: _Optional[float] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ...) -> None: ...
+
+class WorkerInfo(_message.Message):
+    __slots__ = ("worker_id", "worker_index", "name", "active", "last_pushed_version")
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    WORKER_INDEX_FIELD_NUMBER: _ClassVar[int]
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    ACTIVE_FIELD_NUMBER: _ClassVar[int]
+    LAST_PUSHED_VERSION_FIELD_NUMBER: _ClassVar[int]
+    worker_id: str
+    worker_index: int
+    name: str
+    active: bool
+    last_pushed_version: int
+    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., name: _Optional[str] = ..., active: _Optional[bool] = ..., last_pushed_version: _Optional[int] = ...) -> None: ...
+
+class StatusResponse(_message.Message):
+    __slots__ = ("round", "version", "active_workers", "settings", "workers", "last_round", "pushes_in_round", "initialized", "rounds_completed", "stragglers_dropped")
+    ROUND_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    ACTIVE_WORKERS_FIELD_NUMBER: _ClassVar[int]
+    SETTINGS_FIELD_NUMBER: _ClassVar[int]
+    WORKERS_FIELD_NUMBER: _ClassVar[int]
+    LAST_ROUND_FIELD_NUMBER: _ClassVar[int]
+    PUSHES_IN_ROUND_FIELD_NUMBER: _ClassVar[int]
+    INITIALIZED_FIELD_NUMBER: _ClassVar[int]
+    ROUNDS_COMPLETED_FIELD_NUMBER: _ClassVar[int]
+    STRAGGLERS_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    round: int
+    version: int
+    active_workers: int
+    settings: RunSettings
+    workers: _containers.RepeatedCompositeFieldContainer[WorkerInfo]
+    last_round: _containers.RepeatedCompositeFieldContainer[WorkerWeight]
+    pushes_in_round: int
+    initialized: bool
+    rounds_completed: int
+    stragglers_dropped: int
+    def __init__(self, round: _Optional[int] = ..., version: _Optional[int] = ..., active_workers: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., workers: _Optional[_Iterable[_Union[WorkerInfo, _Mapping]]] = ..., last_round: _Optional[_Iterable[_Union[WorkerWeight, _Mapping]]] = ..., pushes_in_round: _Optional[int] = ..., initialized: _Optional[bool] = ..., rounds_completed: _Optional[int] = ..., stragglers_dropped: _Optional[int] = ...) -> None: ...

@@ -1,0 +1,1 @@
+"""The rlps parameter-server service (`rlps server`)."""

@@ -1,0 +1,529 @@
+"""The transport-free core of the parameter server: membership, the synchronous
+barrier, folding pushes into running sums, and releasing versions.
+
+The gRPC servicer is a thin layer over this class; tests drive it directly
+with asyncio. Everything runs on one event loop, so state changes between two
+`await`s are atomic; the heavy numeric work (merge, optimizer step) runs in a
+thread so that health checks and metrics stay responsive.
+
+The synchronous round (one per version):
+  * A round opens when version v is released. Pushes for v are accepted from
+    joined workers; each push first sends its header, then waits for its *turn*
+    (all active workers with a lower index have been folded), then streams its
+    bytes into a staging buffer, is validated and folded into the sums. Folding
+    in worker-index order makes the float sums, hence the weights, identical for
+    the same seed and worker count (bit-for-bit reproducible), while the server
+    holds one staging buffer however many workers push: the others wait in
+    their own gRPC flow-control windows.
+  * The round closes when every active worker has been folded (before the
+    first round closes, also at least `barrier_size` of them), or once
+    `barrier_timeout` has passed since the round's first push and at least
+    `min_workers` pushes are in: the active workers that did not push are
+    dropped (not waited for again until they push or join again).
+  * The last arrival merges (rule), steps the optimizer, releases v + 1 and
+    wakes every waiting pull.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from typing import AsyncIterator, Callable, Sequence
+
+import numpy as np
+
+from rlps.server import errors
+from rlps.server.metrics import ServerMetrics
+from rlps.server.model import Model, as_float64
+from rlps.server.rules import Update, make_rule
+from rlps.server.signal import Signal
+from rlps.server.sums import RoundSums
+from rlps.v1 import parameter_server_pb2 as pb
+from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
+
+log = logging.getLogger("rlps.server")
+
+_KINDS = {"gradient": pb.GRADIENT, "parameters": pb.PARAMETERS}
+
+
+@dataclass
+class Settings:
+    """The run's settings (flags of `rlps server`)."""
+
+    barrier_size: int = 1
+    min_workers: int = 1
+    barrier_timeout: float = 60.0
+    aggregator: str = "l-weighted"
+    h: float | None = None
+    optimizer: str = "adam"
+    lr: float = 3e-4
+    seed: int = 0
+    header_timeout: float = 30.0
+    mode: str = "sync"
+
+    def __post_init__(self) -> None:
+        if self.barrier_size < 1:
+            raise ValueError("--workers must be at least 1")
+        if not 1 <= self.min_workers:
+            raise ValueError("--min-workers must be at least 1")
+        if self.barrier_timeout <= 0:
+            raise ValueError("--barrier-timeout must be positive")
+        if self.h is not None and self.h <= 0:
+            raise ValueError("--h must be positive")
+        if self.mode != "sync":
+            raise ValueError("only --mode sync is implemented")
+        make_rule(self.aggregator)  # fail early on an unknown rule
+
+    @property
+    def effective_h(self) -> float:
+        return float(self.h if self.h is not None else self.barrier_size)
+
+
+@dataclass
+class Member:
+    worker_id: str
+    index: int
+    name: str
+    active: bool = True
+    last_version: int | None = None  # last version whose push was accepted
+
+
+@dataclass
+class Arrival:
+    """One push in the open round."""
+
+    member: Member
+    update: Update
+    score: float
+    env_steps: int
+    done: asyncio.Future
+    folded: bool = False
+    lag: float = 0.0
+
+
+@dataclass
+class RoundRecord:
+    """One closed round, as the round log writes it (docs/round-log.md)."""
+
+    round: int
+    version: int
+    time: float
+    wall: float
+    env_steps: int
+    round_env_steps: int
+    reward_mean: float
+    loss_mean: float
+    aggregator: str
+    workers: list[dict] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)
+    timed_out: bool = False
+    duration: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ParameterServerCore:
+    def __init__(self, settings: Settings, metrics: ServerMetrics | None = None):
+        self.settings = settings
+        self.rule = make_rule(settings.aggregator)
+        self.h = settings.effective_h
+        self.kind = self.rule.update_kind
+        self.model = Model(settings.optimizer, settings.lr)
+        self.metrics = metrics or ServerMetrics()
+        self.members: dict[str, Member] = {}
+        self._names: dict[str, Member] = {}
+        self.arrivals: dict[str, Arrival] = {}
+        self.sums: RoundSums | None = None
+        self._staging = bytearray()
+        self._staging_lock = asyncio.Lock()
+        self._changed = Signal()
+        self._timer: asyncio.TimerHandle | None = None
+        self._timed_out = False
+        self._closing = False
+        self._dropped: list[str] = []
+        self._first_push: float | None = None
+        self._opened = time.monotonic()
+        self._start = time.monotonic()
+        self.rounds_completed = 0
+        self.stragglers_dropped = 0
+        self.env_steps = 0
+        self.last_round: list[pb.WorkerWeight] = []
+        self.listeners: list[Callable[[RoundRecord], None]] = []
+        #: Called in the closing thread after each step; may return a callable
+        #: to run afterwards off the event loop (used for checkpoints).
+        self.after_step: Callable[["ParameterServerCore"], Callable[[], None] | None] | None = None
+        self._background: set[asyncio.Future] = set()
+
+    # ----------------------------------------------------------------- settings
+    def run_settings(self) -> pb.RunSettings:
+        s = self.settings
+        return pb.RunSettings(
+            barrier_size=s.barrier_size, min_workers=s.min_workers, barrier_timeout_seconds=s.barrier_timeout,
+            aggregator=s.aggregator, h=self.h, update_kind=_KINDS[self.kind], optimizer=s.optimizer,
+            learning_rate=s.lr, seed=s.seed, mode=s.mode)
+
+    @property
+    def version(self) -> int:
+        return self.model.version
+
+    # --------------------------------------------------------------- membership
+    def join(self, name: str, tensors: Sequence[pb.TensorSpec]) -> pb.JoinResponse:
+        specs = self._parse_specs(tensors) if tensors else []
+        if specs:
+            if self.model.specs is None:
+                self._set_layout(specs)
+            elif sorted(specs, key=lambda s: s.name) != sorted(self.model.specs, key=lambda s: s.name):
+                raise errors.LayoutMismatch(
+                    f"tensor layout differs from the run's: {_diff(specs, self.model.specs)}")
+        member = self._names.get(name) if name else None
+        if member is None:
+            index = len(self.members)
+            wid = name or f"worker-{index}"
+            while wid in self.members:
+                wid = f"{wid}-{index}"
+            member = Member(wid, index, name or wid)
+            self.members[wid] = member
+            self._names[member.name] = member
+        member.active = True
+        self._update_active_gauge()
+        self._changed.notify()
+        log.info("join %s (index %d)", member.worker_id, member.index)
+        return pb.JoinResponse(
+            worker_id=member.worker_id, worker_index=member.index, settings=self.run_settings(),
+            tensors=[s.to_proto() for s in self.model.specs or ()],
+            needs_initial_weights=not self.model.initialized, version=self.model.version)
+
+    def leave(self, worker_id: str) -> None:
+        member = self._member(worker_id)
+        member.active = False
+        log.info("leave %s", worker_id)
+        self._update_active_gauge()
+        self._changed.notify()
+        self._close_soon()
+
+    # -------------------------------------------------------------------- pulls
+    async def pull(self, min_version: int) -> tuple[int, list[Spec], bytes]:
+        """Wait until a version >= min_version is released; return it."""
+        await self._changed.wait_for(
+            lambda: self.model.initialized and self.model.version >= min_version and not self._closing)
+        self.metrics.pull_bytes.inc(len(self.model.snapshot))
+        return self.model.version, list(self.model.specs or ()), self.model.snapshot
+
+    # -------------------------------------------------------------------- pushes
+    async def push(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> pb.PushResponse:
+        """Accept one update; refusals raise errors.Refused and change nothing."""
+        member = self._member(header.worker_id)
+        for what in ("reward", "loss"):
+            if not np.isfinite(getattr(header, what)):
+                raise errors.InvalidUpdate(f"{what} is not finite: {getattr(header, what)}", "non_finite")
+        if header.kind == pb.INITIAL:
+            return await self._push_initial(header, data)
+        if header.kind != _KINDS[self.kind]:
+            raise errors.InvalidUpdate(
+                f"rule {self.rule.name} expects {self.kind.upper()} updates, got "
+                f"{pb.UpdateKind.Name(header.kind)}", "wrong_kind")
+        if not self.model.initialized:
+            raise errors.StaleVersion("the server holds no weights yet: push INITIAL first", "not_initialized")
+        specs = self._check_push_specs(header.tensors)
+        version = header.version
+        if member.last_version == version:
+            return self._ack(version, duplicate=True)
+        previous = self.arrivals.get(member.worker_id)
+        if previous is not None and not previous.folded:
+            # A retry while the first attempt still streams: its outcome decides.
+            if await asyncio.shield(previous.done):
+                return self._ack(version, duplicate=True)
+        if version != self.model.version or self._closing:
+            if version > self.model.version:
+                raise errors.StaleVersion(
+                    f"version {version} is from the future: the open round is {self.model.version}",
+                    "future_version")
+            raise errors.StaleVersion(
+                f"stale push: version {version} is closed, the open round is "
+                f"{self.model.version + (1 if self._closing else 0)}; pull the latest weights")
+        update = Update(header.reward, header.loss, header.num_samples)
+        arrival = Arrival(member, update, self.rule.score(update), header.env_steps,
+                          asyncio.get_running_loop().create_future())
+        self.arrivals[member.worker_id] = arrival
+        member.active = True
+        now = time.monotonic()
+        if self._first_push is None:
+            self._first_push = now
+            self._timer = asyncio.get_running_loop().call_later(
+                self.settings.barrier_timeout, self._on_timeout, version)
+        self._drop_stragglers_if_due()
+        try:
+            await self._changed.wait_for(lambda: self._my_turn(arrival))
+            async with self._staging_lock:
+                values = await self._receive(specs, data)
+                self.sums.fold({s.name: as_float64(values[s.name], s) for s in specs}, arrival.score)
+        except BaseException:
+            del self.arrivals[member.worker_id]
+            arrival.done.set_result(False)
+            self._changed.notify()
+            self._close_soon()
+            raise
+        arrival.folded = True
+        arrival.lag = time.monotonic() - self._first_push
+        member.last_version = version
+        arrival.done.set_result(True)
+        self._observe_push(arrival)
+        self._changed.notify()
+        if self._ready_to_close():
+            await self._close()
+        return self._ack(version)
+
+    async def _push_initial(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> pb.PushResponse:
+        if header.version != 0:
+            raise errors.InvalidUpdate("an INITIAL push must carry version 0", "invalid")
+        if self.model.initialized:
+            return self._ack(self.model.version, duplicate=True)
+        if self.model.specs is None:
+            self._set_layout(self._parse_specs(header.tensors))
+        specs = self._check_push_specs(header.tensors)
+        async with self._staging_lock:
+            if self.model.initialized:  # another proposal won while we waited
+                return self._ack(self.model.version, duplicate=True)
+            values = await self._receive(specs, data)
+            self.model.initialize(values)
+        self._opened = time.monotonic()
+        self.metrics.model_version.set(self.model.version)
+        self._changed.notify()
+        log.info("initial weights from %s: %d tensors, %d bytes", header.worker_id, len(specs), self.model.nbytes)
+        return self._ack(0)
+
+    def _ack(self, version: int, duplicate: bool = False) -> pb.PushResponse:
+        return pb.PushResponse(round=version, next_version=version + 1, duplicate=duplicate)
+
+    async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes]) -> dict[str, np.ndarray]:
+        """Stream a payload into the staging buffer and validate it; nothing is folded yet."""
+        total = sum(s.nbytes for s in specs)
+        if len(self._staging) < total:
+            self._staging = bytearray(total)
+        view = memoryview(self._staging)
+        pos = 0
+        async for chunk in data:
+            n = len(chunk)
+            if n > CHUNK_LIMIT:
+                raise errors.InvalidUpdate(f"chunk of {n} bytes exceeds the {CHUNK_LIMIT}-byte limit",
+                                           "chunk_too_large")
+            if pos + n > total:
+                raise errors.InvalidUpdate(
+                    f"payload longer than its tensors: more than {total} bytes for the shapes given",
+                    "wrong_length")
+            view[pos:pos + n] = chunk
+            pos += n
+        if pos != total:
+            raise errors.InvalidUpdate(f"stream ended after {pos} of {total} bytes", "wrong_length")
+        values = split(specs, view[:total])
+        for s in specs:
+            if not np.isfinite(as_float64(values[s.name], s)).all():
+                raise errors.InvalidUpdate(f"tensor {s.name!r} has non-finite values", "non_finite")
+        self.metrics.push_bytes.inc(total)
+        return values
+
+    # ------------------------------------------------------------------- barrier
+    def _my_turn(self, arrival: Arrival) -> bool:
+        """Fold in worker-index order: every lower active worker is already in."""
+        idx = arrival.member.index
+        for m in self.members.values():
+            if m.index < idx and m.active:
+                other = self.arrivals.get(m.worker_id)
+                if other is None or not other.folded:
+                    return False
+        return True
+
+    def _need(self) -> int:
+        # The first round waits for the whole barrier to assemble; later rounds
+        # wait for the active workers (a dropped straggler is not waited for).
+        return self.settings.barrier_size if self.rounds_completed == 0 else 1
+
+    def _ready_to_close(self) -> bool:
+        if self._closing or not self.arrivals or any(not a.folded for a in self.arrivals.values()):
+            return False
+        active = {m.worker_id for m in self.members.values() if m.active}
+        if active <= self.arrivals.keys() and len(self.arrivals) >= self._need():
+            return True
+        return self._timed_out and len(self.arrivals) >= self.settings.min_workers
+
+    def _on_timeout(self, version: int) -> None:
+        if version != self.model.version or self._closing:
+            return
+        self._timed_out = True
+        self._drop_stragglers_if_due()
+        self._close_soon()
+
+    def _drop_stragglers_if_due(self) -> None:
+        """After the timeout, with a quorum in, stop waiting for workers that sent nothing."""
+        if not self._timed_out or len(self.arrivals) < self.settings.min_workers:
+            return
+        for m in self.members.values():
+            if m.active and m.worker_id not in self.arrivals:
+                m.active = False
+                self._dropped.append(m.worker_id)
+                self.stragglers_dropped += 1
+                self.metrics.stragglers_dropped.inc()
+                log.warning("round %d: dropped straggler %s", self.model.version, m.worker_id)
+        self._update_active_gauge()
+        self._changed.notify()
+
+    def _close_soon(self) -> None:
+        if self._ready_to_close():
+            task = asyncio.ensure_future(self._close())
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
+
+    async def _close(self) -> None:
+        """Merge, step, release: the last arrival does this and wakes every waiter."""
+        self._closing = True
+        if self._timer is not None:
+            self._timer.cancel()
+        arrivals = sorted(self.arrivals.values(), key=lambda a: a.member.index)
+        scores = [a.score for a in arrivals]
+        alpha, beta = self.rule.coefficients(scores, self.h)
+        weights = alpha * np.asarray(scores, np.float64) + beta
+        merged, statistics = self.sums.merged(alpha, beta), self.sums.statistics()
+        t0 = time.monotonic()
+        post = await asyncio.to_thread(self._step, merged, statistics)
+        now = time.monotonic()
+        self.metrics.optimizer_step.observe(now - t0)
+        record = self._record(arrivals, weights, now)
+        self.metrics.barrier_wait.observe(now - (self._first_push or now))
+        self.metrics.round_duration.observe(now - self._opened)
+        self.metrics.rounds.inc()
+        if self._timed_out:
+            self.metrics.barrier_timeouts.inc()
+        self.metrics.model_version.set(self.model.version)
+        self.metrics.round_reward.set(record.reward_mean)
+        for w in weights:
+            self.metrics.aggregation_weight.observe(float(w))
+        # Open the next round.
+        self.arrivals = {}
+        self.sums.reset()
+        self._timer, self._timed_out, self._dropped, self._first_push = None, False, [], None
+        self._opened = now
+        self.rounds_completed += 1
+        self._closing = False
+        self._update_active_gauge()
+        self._changed.notify()
+        if post is not None:
+            task = asyncio.ensure_future(asyncio.to_thread(post))
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
+        for listener in self.listeners:
+            try:
+                listener(record)
+            except Exception:  # a broken listener must not stop training
+                log.exception("round listener failed")
+
+    def _step(self, merged, statistics):
+        self.model.step(merged, statistics, self.kind)
+        self.model.release()
+        return self.after_step(self) if self.after_step else None
+
+    def _record(self, arrivals: list[Arrival], weights: np.ndarray, now: float) -> RoundRecord:
+        self.last_round = [
+            pb.WorkerWeight(worker_id=a.member.worker_id, worker_index=a.member.index, weight=float(w),
+                            reward=a.update.reward, loss=a.update.loss, num_samples=a.update.num_samples)
+            for a, w in zip(arrivals, weights)]
+        round_steps = sum(a.env_steps for a in arrivals)
+        self.env_steps += round_steps
+        return RoundRecord(
+            round=self.model.version - 1, version=self.model.version, time=now - self._start, wall=time.time(),
+            env_steps=self.env_steps, round_env_steps=round_steps,
+            reward_mean=float(np.mean([a.update.reward for a in arrivals])),
+            loss_mean=float(np.mean([a.update.loss for a in arrivals])), aggregator=self.rule.name,
+            workers=[{"id": a.member.worker_id, "index": a.member.index, "reward": a.update.reward,
+                      "loss": a.update.loss, "weight": float(w), "samples": a.update.num_samples,
+                      "env_steps": a.env_steps, "lag": a.lag} for a, w in zip(arrivals, weights)],
+            dropped=list(self._dropped), timed_out=self._timed_out,
+            duration=now - (self._first_push or now))
+
+    def _observe_push(self, a: Arrival) -> None:
+        self.metrics.straggler_lag.observe(a.lag)
+        self.metrics.worker_reward.observe(a.update.reward)
+        self.metrics.worker_loss.observe(a.update.loss)
+
+    def _update_active_gauge(self) -> None:
+        self.metrics.workers_active.set(sum(m.active for m in self.members.values()))
+
+    # ------------------------------------------------------------------ layout
+    def _set_layout(self, specs: list[Spec]) -> None:
+        self.model.set_layout(specs)
+        self.sums = RoundSums(specs, weighted=True)
+        self._staging = bytearray(sum(s.nbytes for s in specs))
+
+    def _parse_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
+        specs = [Spec.from_proto(t) for t in tensors]
+        try:
+            for s in specs:
+                check_spec(s)
+        except LayoutError as e:
+            raise errors.InvalidUpdate(str(e), "invalid_spec") from None
+        names = [s.name for s in specs]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise errors.InvalidUpdate(f"duplicate tensor names: {', '.join(dup)}", "duplicate_tensor")
+        return specs
+
+    def _check_push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
+        """The push's specs (in its order), each equal to the run's."""
+        specs = self._parse_specs(tensors)
+        layout = {s.name: s for s in self.model.specs or ()}
+        got = {s.name for s in specs}
+        unknown = sorted(got - layout.keys())
+        if unknown:
+            raise errors.InvalidUpdate(f"unknown tensor(s): {', '.join(unknown)}", "unknown_tensor")
+        missing = sorted(layout.keys() - got)
+        if missing:
+            raise errors.InvalidUpdate(f"missing tensor(s): {', '.join(missing)}", "missing_tensor")
+        for s in specs:
+            want = layout[s.name]
+            if s.dtype != want.dtype:
+                raise errors.InvalidUpdate(
+                    f"tensor {s.name!r}: dtype {s.dtype_name}, the run's is {want.dtype_name}", "wrong_dtype")
+            if s.shape != want.shape:
+                raise errors.InvalidUpdate(
+                    f"tensor {s.name!r}: shape {list(s.shape)}, the run's is {list(want.shape)}", "wrong_shape")
+            if s.role != want.role:
+                raise errors.InvalidUpdate(f"tensor {s.name!r}: role differs from the run's", "wrong_role")
+        return specs
+
+    def _member(self, worker_id: str) -> Member:
+        member = self.members.get(worker_id)
+        if member is None:
+            raise errors.UnknownWorker(f"unknown worker {worker_id!r}: call Join first")
+        return member
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> pb.StatusResponse:
+        return pb.StatusResponse(
+            round=self.model.version, version=self.model.version,
+            active_workers=sum(m.active for m in self.members.values()), settings=self.run_settings(),
+            workers=[pb.WorkerInfo(worker_id=m.worker_id, worker_index=m.index, name=m.name, active=m.active,
+                                   last_pushed_version=m.last_version or 0)
+                     for m in sorted(self.members.values(), key=lambda m: m.index)],
+            last_round=self.last_round, pushes_in_round=sum(a.folded for a in self.arrivals.values()),
+            initialized=self.model.initialized, rounds_completed=self.rounds_completed,
+            stragglers_dropped=self.stragglers_dropped)
+
+    async def drain(self) -> None:
+        """Wait for background work (checkpoint writes) to finish."""
+        if self._background:
+            await asyncio.gather(*list(self._background), return_exceptions=True)
+
+
+def _diff(got: list[Spec], want: list[Spec]) -> str:
+    g, w = {s.name: s for s in got}, {s.name: s for s in want}
+    parts = []
+    if g.keys() - w.keys():
+        parts.append("unknown " + ", ".join(sorted(g.keys() - w.keys())))
+    if w.keys() - g.keys():
+        parts.append("missing " + ", ".join(sorted(w.keys() - g.keys())))
+    for n in sorted(g.keys() & w.keys()):
+        if g[n] != w[n]:
+            parts.append(f"{n}: {g[n].dtype_name}{list(g[n].shape)} vs {w[n].dtype_name}{list(w[n].shape)}")
+    return "; ".join(parts) or "order"

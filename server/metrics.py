@@ -1,0 +1,63 @@
+"""Prometheus metrics of the parameter server, on a registry of its own.
+
+Names follow Prometheus conventions: base units (seconds, bytes), `_total` on
+counters, no per-worker labels (worker counts are unbounded; per-worker values
+go to the round log and GetStatus instead). Buckets reach minutes because a
+round waits for whole rollouts.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+
+import rlps
+
+_SECONDS = (0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600)
+_WEIGHTS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0)
+_SIGNED = (-1e5, -1e4, -1e3, -300, -100, -30, -10, -3, -1, 0, 1, 3, 10, 30, 100, 200, 300,
+           500, 1e3, 3e3, 1e4, 3e4, 1e5, 3e5)
+
+
+class ServerMetrics:
+    def __init__(self, registry: CollectorRegistry | None = None):
+        r = self.registry = registry or CollectorRegistry()
+        self.barrier_wait = Histogram(
+            "rlps_barrier_wait_seconds", "Round's first push to barrier release.", buckets=_SECONDS, registry=r)
+        self.straggler_lag = Histogram(
+            "rlps_straggler_lag_seconds", "Each accepted push, measured from the round's first push.",
+            buckets=_SECONDS, registry=r)
+        self.round_duration = Histogram(
+            "rlps_round_duration_seconds", "Previous release to this release (a whole round).",
+            buckets=_SECONDS, registry=r)
+        self.rounds = Counter("rlps_rounds_total", "Rounds closed.", registry=r)
+        self.barrier_timeouts = Counter(
+            "rlps_barrier_timeouts_total", "Rounds closed by the barrier timeout.", registry=r)
+        self.stragglers_dropped = Counter(
+            "rlps_stragglers_dropped_total", "Active workers dropped from a round for not pushing in time.",
+            registry=r)
+        self.workers_active = Gauge("rlps_workers_active", "Workers the open round waits for.", registry=r)
+        self.model_version = Gauge("rlps_model_version", "Latest released version.", registry=r)
+        self.push_bytes = Counter("rlps_push_bytes_total", "Tensor bytes received in pushes.", registry=r)
+        self.pull_bytes = Counter("rlps_pull_bytes_total", "Tensor bytes sent in pulls.", registry=r)
+        self.rejected = Counter(
+            "rlps_rejected_requests_total", "Requests refused, by reason.", ["reason"], registry=r)
+        self.aggregation_weight = Histogram(
+            "rlps_aggregation_weight", "Weights w_i the aggregation rule gave to pushes.",
+            buckets=_WEIGHTS, registry=r)
+        self.worker_reward = Histogram(
+            "rlps_worker_reward", "Rewards (mean episodic return) carried by pushes.", buckets=_SIGNED, registry=r)
+        self.worker_loss = Histogram(
+            "rlps_worker_loss", "Losses carried by pushes.", buckets=_SIGNED, registry=r)
+        self.round_reward = Gauge("rlps_round_reward_mean", "Mean reward of the last closed round.", registry=r)
+        self.optimizer_step = Histogram(
+            "rlps_optimizer_step_seconds", "Merge plus optimizer step at the barrier.", buckets=_SECONDS, registry=r)
+        self.grpc_requests = Counter(
+            "rlps_grpc_requests_total", "gRPC calls handled, by method and status code.", ["method", "code"],
+            registry=r)
+        self.grpc_latency = Histogram(
+            "rlps_grpc_request_duration_seconds", "gRPC call latency by method.", ["method"], buckets=_SECONDS,
+            registry=r)
+        self.checkpoint_seconds = Histogram(
+            "rlps_checkpoint_write_seconds", "Time to write one checkpoint.", buckets=_SECONDS, registry=r)
+        self.build = Info("rlps_build", "rlps build information.", registry=r)
+        self.build.info({"version": rlps.__version__})

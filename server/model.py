@@ -1,0 +1,111 @@
+"""The server's model: named tensors, their optimizer, and the released snapshot.
+
+The server knows no network architecture. It holds whatever tensors the first
+worker (or a checkpoint) proposed, applies merged gradients with a torch
+optimizer, and keeps the bytes of the latest released version so that any
+number of pulls can stream them without touching the live tensors.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from rlps.v1 import parameter_server_pb2 as pb
+from rlps.wire import Spec
+
+OPTIMIZERS = ("adam", "sgd")
+
+_TORCH_DTYPES = {pb.FLOAT32: torch.float32, pb.FLOAT64: torch.float64,
+                 pb.FLOAT16: torch.float16, pb.BFLOAT16: torch.bfloat16}
+
+
+def to_torch(array: np.ndarray, spec: Spec) -> torch.Tensor:
+    """A torch tensor (a copy) of a wire array; bfloat16 arrives as uint16 words."""
+    if spec.dtype == pb.BFLOAT16:
+        return torch.from_numpy(array.view(np.int16).copy()).view(torch.bfloat16).reshape(spec.shape)
+    return torch.from_numpy(np.array(array, copy=True)).reshape(spec.shape)
+
+
+def as_float64(array: np.ndarray, spec: Spec) -> np.ndarray:
+    """The values of a wire array as float64 (for accumulation)."""
+    if spec.dtype == pb.BFLOAT16:
+        return torch.from_numpy(array.view(np.int16)).view(torch.bfloat16).to(torch.float64).numpy()
+    return array
+
+
+def wire_bytes(t: torch.Tensor) -> memoryview:
+    t = t.detach().contiguous()
+    if t.dtype == torch.bfloat16:
+        t = t.view(torch.int16)
+    return memoryview(t.numpy()).cast("B")
+
+
+class Model:
+    """Tensors in layout order, an optimizer over the PARAMETER ones, a version."""
+
+    def __init__(self, optimizer: str = "adam", lr: float = 3e-4):
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
+        self.optimizer_name = optimizer
+        self.lr = lr
+        self.specs: list[Spec] | None = None
+        self.tensors: dict[str, torch.Tensor] = {}
+        self.optimizer: torch.optim.Optimizer | None = None
+        self.version = 0
+        self.snapshot: bytes = b""
+
+    @property
+    def initialized(self) -> bool:
+        return bool(self.tensors)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(s.nbytes for s in self.specs or ())
+
+    def parameters(self) -> list[tuple[Spec, torch.Tensor]]:
+        return [(s, self.tensors[s.name]) for s in self.specs or () if s.role == pb.PARAMETER]
+
+    def set_layout(self, specs: Sequence[Spec]) -> None:
+        self.specs = list(specs)
+
+    def initialize(self, arrays: Mapping[str, np.ndarray], version: int = 0) -> None:
+        """Take the first proposal (or a checkpoint) as the weights of `version`."""
+        assert self.specs is not None
+        self.tensors = {s.name: to_torch(arrays[s.name], s) for s in self.specs}
+        params = [t.requires_grad_(True) for s, t in self.parameters()]
+        if self.optimizer_name == "adam":
+            # eps 1e-5: the PPO setting (field notes); Adam's default 1e-8 is less stable here.
+            self.optimizer = torch.optim.Adam(params, lr=self.lr, eps=1e-5)
+        else:
+            self.optimizer = torch.optim.SGD(params, lr=self.lr)
+        self.version = version
+        self.release()
+
+    def step(self, merged: Mapping[str, np.ndarray], statistics: Mapping[str, np.ndarray],
+             kind: str) -> None:
+        """Apply one round: an optimizer step on gradients, or new parameters (FedAvg).
+
+        STATISTIC tensors always get the round's summed increments added.
+        """
+        assert self.optimizer is not None
+        with torch.no_grad():
+            if kind == "gradient":
+                for spec, t in self.parameters():
+                    t.grad = torch.from_numpy(np.asarray(merged[spec.name])).to(t.dtype).reshape(spec.shape)
+                self.optimizer.step()
+                self.optimizer.zero_grad(set_to_none=True)
+            else:
+                for spec, t in self.parameters():
+                    t.copy_(torch.from_numpy(np.asarray(merged[spec.name])).to(t.dtype).reshape(spec.shape))
+            for name, inc in statistics.items():
+                t = self.tensors[name]
+                t.add_(torch.from_numpy(np.asarray(inc)).to(t.dtype).reshape(t.shape))
+        self.version += 1
+
+    def release(self) -> None:
+        """Freeze the current tensors as the bytes every pull of this version streams."""
+        assert self.specs is not None
+        self.snapshot = b"".join(wire_bytes(self.tensors[s.name]) for s in self.specs)

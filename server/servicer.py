@@ -1,0 +1,142 @@
+"""The gRPC servicer: a thin layer that maps messages to the core and refusals to status codes.
+
+It checks the bearer token, times and counts every call, reads the push
+header under its own timeout and turns the remaining stream into plain bytes
+for the core. No barrier or aggregation logic lives here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import hmac
+import time
+from typing import AsyncIterator
+
+import grpc
+
+from rlps.server import errors
+from rlps.server.core import ParameterServerCore
+from rlps.v1 import parameter_server_pb2 as pb
+from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
+from rlps.wire import DEFAULT_CHUNK_BYTES
+
+
+def _handled(method: str, streaming_response: bool = False):
+    """Wrap a servicer method: auth, metrics, and Refused -> status code."""
+
+    def deco(fn):
+        if streaming_response:
+            @functools.wraps(fn)
+            async def gen_wrapper(self, request, context):
+                t0, code = time.monotonic(), grpc.StatusCode.OK
+                try:
+                    self._authorize(context)
+                    async for item in fn(self, request, context):
+                        yield item
+                except errors.Refused as e:
+                    code = e.code
+                    self._reject(e)
+                    await context.abort(e.code, str(e))
+                except asyncio.CancelledError:
+                    code = grpc.StatusCode.CANCELLED
+                    raise
+                finally:
+                    self._count(method, code, t0)
+            return gen_wrapper
+
+        @functools.wraps(fn)
+        async def wrapper(self, request, context):
+            t0, code = time.monotonic(), grpc.StatusCode.OK
+            try:
+                self._authorize(context)
+                return await fn(self, request, context)
+            except errors.Refused as e:
+                code = e.code
+                self._reject(e)
+                await context.abort(e.code, str(e))
+            except asyncio.CancelledError:
+                code = grpc.StatusCode.CANCELLED
+                if method == "PushGradient":
+                    self._reject(errors.StreamCut("stream cut off mid-push"))
+                raise
+            finally:
+                self._count(method, code, t0)
+        return wrapper
+
+    return deco
+
+
+class ParameterServerServicer(pb_grpc.ParameterServerServicer):
+    def __init__(self, core: ParameterServerCore, token: str | None = None,
+                 chunk_bytes: int = DEFAULT_CHUNK_BYTES):
+        self.core = core
+        self.metrics = core.metrics
+        self._expected = f"Bearer {token}".encode() if token else None
+        self.chunk_bytes = chunk_bytes
+
+    # ------------------------------------------------------------------ helpers
+    def _authorize(self, context: grpc.aio.ServicerContext) -> None:
+        if self._expected is None:
+            return
+        got = dict(context.invocation_metadata() or ()).get("authorization")
+        if got is None:
+            raise errors.Unauthenticated("missing bearer token (metadata 'authorization: Bearer <token>')")
+        if not hmac.compare_digest(got.encode(), self._expected):
+            raise errors.Unauthenticated("wrong bearer token")
+
+    def _reject(self, e: errors.Refused) -> None:
+        self.metrics.rejected.labels(e.reason).inc()
+
+    def _count(self, method: str, code: grpc.StatusCode, t0: float) -> None:
+        self.metrics.grpc_requests.labels(method, code.name).inc()
+        self.metrics.grpc_latency.labels(method).observe(time.monotonic() - t0)
+
+    # ------------------------------------------------------------------- calls
+    @_handled("Join")
+    async def Join(self, request: pb.JoinRequest, context) -> pb.JoinResponse:
+        return self.core.join(request.name, request.tensors)
+
+    @_handled("Leave")
+    async def Leave(self, request: pb.LeaveRequest, context) -> pb.LeaveResponse:
+        self.core.leave(request.worker_id)
+        return pb.LeaveResponse()
+
+    @_handled("GetStatus")
+    async def GetStatus(self, request: pb.StatusRequest, context) -> pb.StatusResponse:
+        return self.core.status()
+
+    @_handled("PushGradient")
+    async def PushGradient(self, request_iterator: AsyncIterator[pb.PushChunk], context) -> pb.PushResponse:
+        stream = request_iterator.__aiter__()
+        try:
+            first = await asyncio.wait_for(stream.__anext__(), self.core.settings.header_timeout)
+        except asyncio.TimeoutError:
+            raise errors.HeaderTimeout(
+                f"no push header within {self.core.settings.header_timeout:g} s") from None
+        except StopAsyncIteration:
+            raise errors.InvalidUpdate("empty push stream: the first message must be a PushHeader",
+                                       "no_header") from None
+        if first.WhichOneof("payload") != "header":
+            raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
+
+        async def data() -> AsyncIterator[bytes]:
+            try:
+                async for msg in stream:
+                    if msg.WhichOneof("payload") != "data":
+                        raise errors.InvalidUpdate("a second PushHeader inside one push", "invalid")
+                    yield msg.data
+            except grpc.aio.AioRpcError as e:  # pragma: no cover - transport detail
+                raise errors.StreamCut(f"stream failed mid-push: {e.details()}") from None
+
+        return await self.core.push(first.header, data())
+
+    @_handled("PullWeights", streaming_response=True)
+    async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
+        version, specs, snapshot = await self.core.pull(request.min_version)
+        yield pb.PullChunk(header=pb.PullHeader(
+            version=version, tensors=[s.to_proto() for s in specs], total_bytes=len(snapshot)))
+        view = memoryview(snapshot)
+        step = self.chunk_bytes
+        for pos in range(0, len(snapshot), step):
+            yield pb.PullChunk(data=view[pos:pos + step].tobytes())
