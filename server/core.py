@@ -15,8 +15,8 @@ The synchronous round (one per version):
     the same seed and worker count (bit-for-bit reproducible), while the server
     holds one staging buffer however many workers push: the others wait in
     their own gRPC flow-control windows.
-  * The round closes when every active worker has been folded (before the
-    first round closes, also at least `barrier_size` of them), or once
+  * The round closes when every active worker has been folded (until
+    `barrier_size` workers have joined, also at least that many), or once
     `barrier_timeout` has passed since the round's first push and at least
     `min_workers` pushes are in: the active workers that did not push are
     dropped (not waited for again until they push or join again).
@@ -337,9 +337,10 @@ class ParameterServerCore:
         return True
 
     def _need(self) -> int:
-        # The first round waits for the whole barrier to assemble; later rounds
-        # wait for the active workers (a dropped straggler is not waited for).
-        return self.settings.barrier_size if self.rounds_completed == 0 else 1
+        # Until `barrier_size` workers have joined, a round waits for that many
+        # pushes (the barrier assembles); afterwards it waits for the active
+        # workers (a dropped straggler or a worker that left is not waited for).
+        return self.settings.barrier_size if len(self.members) < self.settings.barrier_size else 1
 
     def _ready_to_close(self) -> bool:
         if self._closing or not self.arrivals or any(not a.folded for a in self.arrivals.values()):

@@ -78,14 +78,17 @@ def make_rule(name: str) -> Rule:
 def _shares(scores: Sequence[float]) -> tuple[float, float]:
     """(alpha, beta) of a_i / sum(a), with equal shares 1/k when sum(a) == 0.
 
+    A total too small for its reciprocal to be finite (subnormal) counts as zero.
     The equal-share fallback is the limit every weighted rule tends to when the
     scores become equal, so a round of identical rewards (or all-zero losses)
     behaves like Baseline-avg plus the 1/h floor instead of dividing by zero.
     """
     total = float(np.sum(scores, dtype=np.float64))
-    if total == 0.0 or not np.isfinite(total):
+    with np.errstate(divide="ignore", over="ignore"):
+        alpha = np.float64(1.0) / total if total else np.inf
+    if not np.isfinite(alpha):  # zero (or subnormal) total: no information in the scores
         return 0.0, 1.0 / len(scores)
-    return 1.0 / total, 0.0
+    return float(alpha), 0.0
 
 
 @register("sum")

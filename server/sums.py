@@ -48,7 +48,8 @@ class RoundSums:
             v = values[s.name]
             self.s0[s.name] += v
             if s.name in self.s1 and delta != 0.0:
-                self.s1[s.name] += delta * v
+                # float64 product: a Python float times a float32 array stays float32 (NEP 50)
+                self.s1[s.name] += np.multiply(v, delta, dtype=np.float64)
         self.count += 1
 
     def merged(self, alpha: float, beta: float) -> dict[str, np.ndarray]:

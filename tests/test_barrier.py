@@ -1,0 +1,188 @@
+"""The synchronous barrier through a real gRPC server on loopback, with concurrent clients."""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from rlps.client import StalePushError
+from conftest import clients, model, scrape, weights_bytes
+
+
+def grads(init, value):
+    return {k: np.full_like(v, value) for k, v in init.items()}
+
+
+def push_all(cs, version, init, rewards=None, losses=None, order=None):
+    """Every client pushes concurrently (optionally staggered in `order`), then pulls the next version."""
+    rewards = rewards or [float(i) for i in range(len(cs))]
+    losses = losses or [1.0 + i for i in range(len(cs))]
+    order = order or list(range(len(cs)))
+
+    def one(i):
+        time.sleep(0.05 * order.index(i))
+        cs[i].push(version, grads(init, i + 1), reward=rewards[i], loss=losses[i], num_samples=10)
+        return cs[i].pull(version + 1)
+
+    with ThreadPoolExecutor(len(cs)) as ex:
+        return list(ex.map(one, range(len(cs))))
+
+
+def test_all_arrive_then_release(make_server):
+    s = make_server(workers=3, aggregator="sum", optimizer="sgd", lr=0.5)
+    init = model()
+    cs = clients(s, 3, init)
+    for v in range(3):
+        out = push_all(cs, v, init)
+        assert {w.version for w in out} == {v + 1}
+    # sum rule, sgd: each round subtracts lr * (1 + 2 + 3)
+    final = cs[0].pull(3).tensors
+    for k in init:
+        np.testing.assert_allclose(final[k], init[k] - 3 * 0.5 * 6, rtol=1e-6)
+    st = cs[0].status()
+    assert st.rounds_completed == 3 and st.version == 3 and st.active_workers == 3
+    assert [w.weight for w in st.last_round] == [1.0, 1.0, 1.0]
+
+
+def test_first_round_waits_for_the_whole_barrier(make_server):
+    s = make_server(workers=2, aggregator="sum", barrier_timeout=30)
+    init = model()
+    (c0,) = clients(s, 1, init)
+    c0.push(0, grads(init, 1), reward=0, loss=1)
+    time.sleep(0.3)
+    assert c0.status().version == 0, "round closed before the barrier assembled"
+    late = clients(s, 1, init)[0].__class__(s.address, name="late", timeout=10)
+    late.join(init)
+    late.push(0, grads(init, 1), reward=0, loss=1)
+    assert c0.pull(1, timeout=10).version == 1
+
+
+def test_timeout_with_quorum_drops_the_straggler(make_server):
+    s = make_server(workers=3, aggregator="avg", barrier_timeout=1.0, min_workers=2)
+    init = model()
+    cs = clients(s, 3, init)
+    t0 = time.monotonic()
+    with ThreadPoolExecutor(2) as ex:  # worker 2 never pushes: it "died"
+        list(ex.map(lambda i: cs[i].push(0, grads(init, 1), reward=0, loss=1), [0, 1]))
+    assert cs[0].pull(1, timeout=10).version == 1
+    assert time.monotonic() - t0 >= 0.9
+    st = cs[0].status()
+    assert st.stragglers_dropped == 1 and st.active_workers == 2
+    assert not [w for w in st.workers if w.worker_id == "w2"][0].active
+    m = scrape(s)
+    assert m["rlps_barrier_timeouts_total"] == 1 and m["rlps_stragglers_dropped_total"] == 1
+    # The dropped worker is not waited for again: the next round closes at once.
+    t1 = time.monotonic()
+    push_all(cs[:2], 1, init)
+    assert time.monotonic() - t1 < 0.9
+    # ... until it joins (or pushes) again; its stale push is refused.
+    with pytest.raises(StalePushError, match="stale"):
+        cs[2].push(0, grads(init, 1), reward=0, loss=1)
+    cs[2].join(init)
+    out = push_all(cs, 2, init, order=[2, 0, 1])
+    assert out[0].version == 3 and cs[0].status().active_workers == 3
+
+
+def test_timeout_without_quorum_keeps_waiting(make_server):
+    s = make_server(workers=3, aggregator="sum", barrier_timeout=0.5, min_workers=2)
+    init = model()
+    cs = clients(s, 3, init)
+    cs[0].push(0, grads(init, 1), reward=0, loss=1)
+    time.sleep(1.0)
+    assert cs[0].status().version == 0
+    cs[1].push(0, grads(init, 1), reward=0, loss=1)  # quorum reached after the timeout
+    assert cs[0].pull(1, timeout=10).version == 1
+
+
+def test_stale_and_future_versions_are_refused(make_server):
+    s = make_server(workers=1, aggregator="sum")
+    init = model()
+    (c,) = clients(s, 1, init)
+    c.push(0, grads(init, 1), reward=0, loss=1)
+    c.pull(1)
+    before = weights_bytes(s)
+    other = c.__class__(s.address, name="other", timeout=10)
+    other.join(init)
+    with pytest.raises(StalePushError, match="stale push: version 0 is closed"):
+        other.push(0, grads(init, 1), reward=0, loss=1)
+    with pytest.raises(StalePushError, match="from the future"):
+        other.push(7, grads(init, 1), reward=0, loss=1)
+    assert weights_bytes(s) == before
+    m = scrape(s)
+    assert m["rlps_rejected_requests_total{reason=stale_version}"] == 1
+    assert m["rlps_rejected_requests_total{reason=future_version}"] == 1
+
+
+def test_duplicate_push_is_acknowledged_not_counted(make_server):
+    s = make_server(workers=2, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    cs = clients(s, 2, init)
+    r1 = cs[0].push(0, grads(init, 1), reward=0, loss=1)
+    r2 = cs[0].push(0, grads(init, 1), reward=0, loss=1)
+    assert not r1.duplicate and r2.duplicate and r2.round == 0
+    assert cs[0].status().pushes_in_round == 1
+    cs[1].push(0, grads(init, 2), reward=0, loss=1)
+    w = cs[0].pull(1).tensors
+    for k in init:  # 1 + 2, not 1 + 1 + 2
+        np.testing.assert_allclose(w[k], init[k] - 3.0, rtol=1e-6)
+    # A retry after the round closed is still acknowledged, not refused.
+    assert cs[0].push(0, grads(init, 1), reward=0, loss=1).duplicate
+
+
+def test_worker_leaving_mid_round_does_not_hang_it(make_server):
+    s = make_server(workers=3, aggregator="sum", barrier_timeout=60)
+    init = model()
+    cs = clients(s, 3, init)
+    cs[0].push(0, grads(init, 1), reward=0, loss=1)
+    cs[1].push(0, grads(init, 1), reward=0, loss=1)
+    t0 = time.monotonic()
+    cs[2].leave()
+    assert cs[0].pull(1, timeout=10).version == 1
+    assert time.monotonic() - t0 < 5
+    # It rejoins and is waited for again.
+    cs[2].join(init)
+    out = push_all(cs, 1, init)
+    assert out[0].version == 2 and len(cs[0].status().last_round) == 3
+
+
+def test_fold_order_makes_weights_reproducible(make_server):
+    """The same pushes in different arrival orders give bit-identical weights."""
+    results = []
+    for order in ([0, 1, 2, 3], [3, 1, 0, 2], [2, 3, 1, 0]):
+        s = make_server(workers=4, aggregator="r-weighted", optimizer="adam", lr=1e-2)
+        init = model(sizes=((64, 32), (32,), (1000,)))
+        cs = clients(s, 4, init)
+        rng = np.random.default_rng(7)
+        gs = [{k: (rng.standard_normal(v.shape) * 10.0 ** rng.integers(-8, 3, v.shape)).astype(np.float32)
+               for k, v in init.items()} for _ in cs]
+        rewards = [1e5 + 0.1, 1e5 + 3.7, 1e5 - 2.2, 1e5 + 0.9]
+
+        def one(i):
+            time.sleep(0.08 * order.index(i))
+            cs[i].push(0, gs[i], reward=rewards[i], loss=1.0, num_samples=1)
+
+        with ThreadPoolExecutor(4) as ex:
+            list(ex.map(one, range(4)))
+        cs[0].pull(1)
+        results.append(weights_bytes(s))
+    assert results[0] == results[1] == results[2]
+
+
+def test_pull_waits_within_its_deadline(make_server):
+    s = make_server(workers=2, aggregator="sum")
+    init = model()
+    cs = clients(s, 2, init)
+    from rlps.client import RlpsClientError
+
+    with pytest.raises(RlpsClientError, match="DEADLINE_EXCEEDED"):
+        cs[0].pull(1, timeout=0.3)
+    got = {}
+    t = threading.Thread(target=lambda: got.setdefault("w", cs[0].pull(1, timeout=10)))
+    t.start()
+    push_all(cs, 0, init)
+    t.join(10)
+    assert got["w"].version == 1

@@ -1,0 +1,131 @@
+"""The aggregation rules against the paper's formulas, written out naively here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rlps.server.rules import RULES, Update, make_rule
+from rlps.server.sums import RoundSums
+from rlps.wire import Spec
+from rlps.v1 import parameter_server_pb2 as pb
+
+
+def naive_weights(name: str, rewards, losses, samples, h) -> np.ndarray:
+    """Algorithms rweighted / lweighted and the baselines, as the paper writes them."""
+    k = len(rewards)
+    if name == "sum":
+        return np.ones(k)
+    if name == "avg":
+        return np.full(k, 1.0 / k)
+    if name.startswith("r-weighted"):
+        r_min = min(rewards)
+        adjusted = [r - r_min for r in rewards]
+        total = sum(adjusted)
+        w = np.array([(a / total if total else 1.0 / k) + 1.0 / h for a in adjusted])
+    elif name.startswith("l-weighted"):
+        total = sum(abs(l) for l in losses)
+        w = np.array([(abs(l) / total if total else 1.0 / k) + 1.0 / h for l in losses])
+    elif name == "fedavg":
+        total = sum(samples)
+        return np.array([n / total if total else 1.0 / k for n in samples])
+    else:
+        raise KeyError(name)
+    return w / 2 if name.endswith("normalized") else w
+
+
+finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False, allow_subnormal=False)
+
+
+@st.composite
+def rounds(draw):
+    k = draw(st.integers(1, 8))
+    rewards = draw(st.lists(finite, min_size=k, max_size=k))
+    losses = draw(st.lists(finite, min_size=k, max_size=k))
+    samples = draw(st.lists(st.integers(0, 10_000), min_size=k, max_size=k))
+    h = draw(st.sampled_from([float(k), 1.0, 2.5, 16.0]))
+    return rewards, losses, samples, h
+
+
+def _scores(rule, rewards, losses, samples):
+    return [rule.score(Update(r, l, n)) for r, l, n in zip(rewards, losses, samples)]
+
+
+@pytest.mark.parametrize("name", sorted(RULES))
+@settings(max_examples=150, deadline=None)
+@given(case=rounds())
+def test_weights_match_the_paper(name, case):
+    rewards, losses, samples, h = case
+    rule = make_rule(name)
+    got = rule.weights(_scores(rule, rewards, losses, samples), h)
+    want = naive_weights(name, rewards, losses, samples, h)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", sorted(RULES))
+@settings(max_examples=60, deadline=None)
+@given(case=rounds(), seed=st.integers(0, 2**32 - 1), offset=st.sampled_from([0.0, 1e5]))
+def test_streaming_sums_equal_the_naive_merge(name, case, seed, offset):
+    """sum_i w_i g_i from running sums equals the naive formula to float32 precision."""
+    rewards, losses, samples, h = case
+    rewards = [r + offset for r in rewards]  # HumanoidStandup-sized returns
+    rng = np.random.default_rng(seed)
+    specs = [Spec("a", pb.FLOAT32, (5, 3)), Spec("b", pb.FLOAT32, (7,))]
+    grads = [{s.name: rng.standard_normal(s.shape).astype(np.float32) for s in specs} for _ in rewards]
+    rule = make_rule(name)
+    scores = _scores(rule, rewards, losses, samples)
+    sums = RoundSums(specs, weighted=True)
+    for g, a in zip(grads, scores):
+        sums.fold(g, a)
+    alpha, beta = rule.coefficients(scores, h)
+    merged = sums.merged(alpha, beta)
+    w = naive_weights(name, rewards, losses, samples, h)
+    for s in specs:
+        naive = sum(wi * g[s.name].astype(np.float64) for wi, g in zip(w, grads))
+        scale = max(1.0, float(np.abs(w).sum()))
+        np.testing.assert_allclose(merged[s.name].astype(np.float32), naive.astype(np.float32),
+                                   rtol=1e-5, atol=1e-5 * scale)
+
+
+H = 4.0
+
+
+@pytest.mark.parametrize("name,rewards,losses,want", [
+    # all rewards equal: the shares fall back to 1/k
+    ("r-weighted", [5, 5, 5, 5], [1, 1, 1, 1], [0.25 + 0.25] * 4),
+    # negative rewards: offset by the minimum; the worst keeps only 1/h
+    ("r-weighted", [-10, -20, -30, -40], [1, 1, 1, 1], [30 / 60 + 0.25, 20 / 60 + 0.25, 10 / 60 + 0.25, 0.25]),
+    # zero total loss: equal shares
+    ("l-weighted", [1, 2, 3, 4], [0, 0, 0, 0], [0.5] * 4),
+    # losses are taken by absolute value
+    ("l-weighted", [0, 0, 0, 0], [-1, 1, -2, 0], [0.25 + 0.25, 0.25 + 0.25, 0.5 + 0.25, 0.25]),
+    ("l-weighted-normalized", [0, 0, 0, 0], [1, 1, 1, 1], [0.25] * 4),
+])
+def test_edge_cases(name, rewards, losses, want):
+    rule = make_rule(name)
+    got = rule.weights(_scores(rule, rewards, losses, [1] * 4), H)
+    np.testing.assert_allclose(got, want)
+
+
+@pytest.mark.parametrize("name", ["r-weighted", "l-weighted"])
+def test_weights_sum_to_two_and_normalized_to_one_when_h_is_k(name):
+    rule, norm = make_rule(name), make_rule(name + "-normalized")
+    rewards, losses = [3.0, -1.0, 7.0], [0.2, 0.5, 0.1]
+    scores = _scores(rule, rewards, losses, [1, 1, 1])
+    assert rule.weights(scores, 3).sum() == pytest.approx(2.0)
+    assert norm.weights(scores, 3).sum() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("name", sorted(RULES))
+def test_one_worker(name):
+    rule = make_rule(name)
+    w = rule.weights(_scores(rule, [3.0], [0.7], [10]), 1.0)
+    assert w.shape == (1,) and np.isfinite(w).all()
+    assert w[0] == pytest.approx(naive_weights(name, [3.0], [0.7], [10], 1.0)[0])
+
+
+def test_unknown_rule_is_refused():
+    with pytest.raises(ValueError, match="unknown aggregator"):
+        make_rule("median")
