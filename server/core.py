@@ -258,7 +258,7 @@ class ParameterServerCore:
         try:
             await self._changed.wait_for(lambda: self._my_turn(arrival))
             async with self._staging_lock:
-                values = await self._receive(specs, data)
+                values = await self._receive(specs, data, header.total_bytes)
                 self.sums.fold({s.name: as_float64(values[s.name], s) for s in specs}, arrival.score)
         except BaseException:
             del self.arrivals[member.worker_id]
@@ -287,7 +287,7 @@ class ParameterServerCore:
         async with self._staging_lock:
             if self.model.initialized:  # another proposal won while we waited
                 return self._ack(self.model.version, duplicate=True)
-            values = await self._receive(specs, data)
+            values = await self._receive(specs, data, header.total_bytes)
             self.model.initialize(values)
         self._opened = time.monotonic()
         self.metrics.model_version.set(self.model.version)
@@ -298,9 +298,13 @@ class ParameterServerCore:
     def _ack(self, version: int, duplicate: bool = False) -> pb.PushResponse:
         return pb.PushResponse(round=version, next_version=version + 1, duplicate=duplicate)
 
-    async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes]) -> dict[str, np.ndarray]:
+    async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes],
+                       declared: int = 0) -> dict[str, np.ndarray]:
         """Stream a payload into the staging buffer and validate it; nothing is folded yet."""
         total = sum(s.nbytes for s in specs)
+        if declared and declared != total:
+            raise errors.InvalidUpdate(
+                f"total_bytes {declared} does not match the tensors' shapes ({total} bytes)", "wrong_length")
         if len(self._staging) < total:
             self._staging = bytearray(total)
         view = memoryview(self._staging)
@@ -317,6 +321,8 @@ class ParameterServerCore:
             view[pos:pos + n] = chunk
             pos += n
         if pos != total:
+            if declared:
+                raise errors.StreamCut(f"stream cut off mid-push after {pos} of {total} bytes; nothing was counted")
             raise errors.InvalidUpdate(f"stream ended after {pos} of {total} bytes", "wrong_length")
         values = split(specs, view[:total])
         for s in specs:

@@ -121,13 +121,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
 
         async def data() -> AsyncIterator[bytes]:
-            try:
-                async for msg in stream:
-                    if msg.WhichOneof("payload") != "data":
-                        raise errors.InvalidUpdate("a second PushHeader inside one push", "invalid")
-                    yield msg.data
-            except grpc.aio.AioRpcError as e:  # pragma: no cover - transport detail
-                raise errors.StreamCut(f"stream failed mid-push: {e.details()}") from None
+            async for msg in stream:
+                if msg.WhichOneof("payload") != "data":
+                    raise errors.InvalidUpdate("a second PushHeader inside one push", "invalid")
+                yield msg.data
 
         return await self.core.push(first.header, data())
 

@@ -217,7 +217,8 @@ class ParameterServerClient:
         def once() -> PushResult:
             header = pb.PushHeader(worker_id=self.worker_id, version=version, reward=float(reward),
                                    loss=float(loss), num_samples=int(num_samples), kind=_KINDS[kind],
-                                   tensors=[s.to_proto() for s in specs], env_steps=int(env_steps))
+                                   tensors=[s.to_proto() for s in specs], env_steps=int(env_steps),
+                                   total_bytes=sum(len(v) for v in views))
 
             def messages() -> Iterator[pb.PushChunk]:
                 yield pb.PushChunk(header=header)

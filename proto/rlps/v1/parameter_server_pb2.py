@@ -24,21 +24,21 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1erlps/v1/parameter_server.proto\x12\x07rlps.v1\"k\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x05\x64type\x18\x02 \x01(\x0e\x32\x0e.rlps.v1.DType\x12\r\n\x05shape\x18\x03 \x03(\x03\x12!\n\x04role\x18\x04 \x01(\x0e\x32\x13.rlps.v1.TensorRole\"A\n\x0bJoinRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\"\xe8\x01\n\x0bRunSettings\x12\x14\n\x0c\x62\x61rrier_size\x18\x01 \x01(\r\x12\x13\n\x0bmin_workers\x18\x02 \x01(\r\x12\x1f\n\x17\x62\x61rrier_timeout_seconds\x18\x03 \x01(\x01\x12\x12\n\naggregator\x18\x04 \x01(\t\x12\t\n\x01h\x18\x05 \x01(\x01\x12(\n\x0bupdate_kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12\x11\n\toptimizer\x18\x07 \x01(\t\x12\x15\n\rlearning_rate\x18\x08 \x01(\x01\x12\x0c\n\x04seed\x18\t \x01(\x04\x12\x0c\n\x04mode\x18\n \x01(\t\"\xb5\x01\n\x0cJoinResponse\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12&\n\x08settings\x18\x03 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07tensors\x18\x04 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x1d\n\x15needs_initial_weights\x18\x05 \x01(\x08\x12\x0f\n\x07version\x18\x06 \x01(\x04\"!\n\x0cLeaveRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\"\x0f\n\rLeaveResponse\"\xbf\x01\n\nPushHeader\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x0e\n\x06reward\x18\x03 \x01(\x01\x12\x0c\n\x04loss\x18\x04 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x04\x12!\n\x04kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12$\n\x07tensors\x18\x07 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x11\n\tenv_steps\x18\x08 \x01(\x04\"M\n\tPushChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"F\n\x0cPushResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x14\n\x0cnext_version\x18\x02 \x01(\x04\x12\x11\n\tduplicate\x18\x03 \x01(\x08\"5\n\x0bPullRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x13\n\x0bmin_version\x18\x02 \x01(\x04\"X\n\nPullHeader\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x04\"M\n\tPullChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PullHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"\x0f\n\rStatusRequest\"z\n\x0cWorkerWeight\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0e\n\x06weight\x18\x03 \x01(\x01\x12\x0e\n\x06reward\x18\x04 \x01(\x01\x12\x0c\n\x04loss\x18\x05 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x06 \x01(\x04\"p\n\nWorkerInfo\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0c\n\x04name\x18\x03 \x01(\t\x12\x0e\n\x06\x61\x63tive\x18\x04 \x01(\x08\x12\x1b\n\x13last_pushed_version\x18\x05 \x01(\x04\"\xa5\x02\n\x0eStatusResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x16\n\x0e\x61\x63tive_workers\x18\x03 \x01(\r\x12&\n\x08settings\x18\x04 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07workers\x18\x05 \x03(\x0b\x32\x13.rlps.v1.WorkerInfo\x12)\n\nlast_round\x18\x06 \x03(\x0b\x32\x15.rlps.v1.WorkerWeight\x12\x17\n\x0fpushes_in_round\x18\x07 \x01(\r\x12\x13\n\x0binitialized\x18\x08 \x01(\x08\x12\x18\n\x10rounds_completed\x18\t \x01(\x04\x12\x1a\n\x12stragglers_dropped\x18\n \x01(\x04*4\n\x06Limits\x12\x16\n\x12LIMITS_UNSPECIFIED\x10\x00\x12\x12\n\x0b\x43HUNK_LIMIT\x10\x80\x80\x80\x02*S\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0b\n\x07\x46LOAT32\x10\x01\x12\x0b\n\x07\x46LOAT64\x10\x02\x12\x0b\n\x07\x46LOAT16\x10\x03\x12\x0c\n\x08\x42\x46LOAT16\x10\x04**\n\nTensorRole\x12\r\n\tPARAMETER\x10\x00\x12\r\n\tSTATISTIC\x10\x01*T\n\nUpdateKind\x12\x1b\n\x17UPDATE_KIND_UNSPECIFIED\x10\x00\x12\x0c\n\x08GRADIENT\x10\x01\x12\x0e\n\nPARAMETERS\x10\x02\x12\x0b\n\x07INITIAL\x10\x03\x32\xb4\x02\n\x0fParameterServer\x12\x33\n\x04Join\x12\x14.rlps.v1.JoinRequest\x1a\x15.rlps.v1.JoinResponse\x12\x36\n\x05Leave\x12\x15.rlps.v1.LeaveRequest\x1a\x16.rlps.v1.LeaveResponse\x12;\n\x0cPushGradient\x12\x12.rlps.v1.PushChunk\x1a\x15.rlps.v1.PushResponse(\x01\x12\x39\n\x0bPullWeights\x12\x14.rlps.v1.PullRequest\x1a\x12.rlps.v1.PullChunk0\x01\x12<\n\tGetStatus\x12\x16.rlps.v1.StatusRequest\x1a\x17.rlps.v1.StatusResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1erlps/v1/parameter_server.proto\x12\x07rlps.v1\"k\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x05\x64type\x18\x02 \x01(\x0e\x32\x0e.rlps.v1.DType\x12\r\n\x05shape\x18\x03 \x03(\x03\x12!\n\x04role\x18\x04 \x01(\x0e\x32\x13.rlps.v1.TensorRole\"A\n\x0bJoinRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\"\xe8\x01\n\x0bRunSettings\x12\x14\n\x0c\x62\x61rrier_size\x18\x01 \x01(\r\x12\x13\n\x0bmin_workers\x18\x02 \x01(\r\x12\x1f\n\x17\x62\x61rrier_timeout_seconds\x18\x03 \x01(\x01\x12\x12\n\naggregator\x18\x04 \x01(\t\x12\t\n\x01h\x18\x05 \x01(\x01\x12(\n\x0bupdate_kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12\x11\n\toptimizer\x18\x07 \x01(\t\x12\x15\n\rlearning_rate\x18\x08 \x01(\x01\x12\x0c\n\x04seed\x18\t \x01(\x04\x12\x0c\n\x04mode\x18\n \x01(\t\"\xb5\x01\n\x0cJoinResponse\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12&\n\x08settings\x18\x03 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07tensors\x18\x04 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x1d\n\x15needs_initial_weights\x18\x05 \x01(\x08\x12\x0f\n\x07version\x18\x06 \x01(\x04\"!\n\x0cLeaveRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\"\x0f\n\rLeaveResponse\"\xd4\x01\n\nPushHeader\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x0e\n\x06reward\x18\x03 \x01(\x01\x12\x0c\n\x04loss\x18\x04 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x04\x12!\n\x04kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12$\n\x07tensors\x18\x07 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x11\n\tenv_steps\x18\x08 \x01(\x04\x12\x13\n\x0btotal_bytes\x18\t \x01(\x04\"M\n\tPushChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"F\n\x0cPushResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x14\n\x0cnext_version\x18\x02 \x01(\x04\x12\x11\n\tduplicate\x18\x03 \x01(\x08\"5\n\x0bPullRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x13\n\x0bmin_version\x18\x02 \x01(\x04\"X\n\nPullHeader\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x04\"M\n\tPullChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PullHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"\x0f\n\rStatusRequest\"z\n\x0cWorkerWeight\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0e\n\x06weight\x18\x03 \x01(\x01\x12\x0e\n\x06reward\x18\x04 \x01(\x01\x12\x0c\n\x04loss\x18\x05 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x06 \x01(\x04\"p\n\nWorkerInfo\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0c\n\x04name\x18\x03 \x01(\t\x12\x0e\n\x06\x61\x63tive\x18\x04 \x01(\x08\x12\x1b\n\x13last_pushed_version\x18\x05 \x01(\x04\"\xa5\x02\n\x0eStatusResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x16\n\x0e\x61\x63tive_workers\x18\x03 \x01(\r\x12&\n\x08settings\x18\x04 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07workers\x18\x05 \x03(\x0b\x32\x13.rlps.v1.WorkerInfo\x12)\n\nlast_round\x18\x06 \x03(\x0b\x32\x15.rlps.v1.WorkerWeight\x12\x17\n\x0fpushes_in_round\x18\x07 \x01(\r\x12\x13\n\x0binitialized\x18\x08 \x01(\x08\x12\x18\n\x10rounds_completed\x18\t \x01(\x04\x12\x1a\n\x12stragglers_dropped\x18\n \x01(\x04*4\n\x06Limits\x12\x16\n\x12LIMITS_UNSPECIFIED\x10\x00\x12\x12\n\x0b\x43HUNK_LIMIT\x10\x80\x80\x80\x02*S\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0b\n\x07\x46LOAT32\x10\x01\x12\x0b\n\x07\x46LOAT64\x10\x02\x12\x0b\n\x07\x46LOAT16\x10\x03\x12\x0c\n\x08\x42\x46LOAT16\x10\x04**\n\nTensorRole\x12\r\n\tPARAMETER\x10\x00\x12\r\n\tSTATISTIC\x10\x01*T\n\nUpdateKind\x12\x1b\n\x17UPDATE_KIND_UNSPECIFIED\x10\x00\x12\x0c\n\x08GRADIENT\x10\x01\x12\x0e\n\nPARAMETERS\x10\x02\x12\x0b\n\x07INITIAL\x10\x03\x32\xb4\x02\n\x0fParameterServer\x12\x33\n\x04Join\x12\x14.rlps.v1.JoinRequest\x1a\x15.rlps.v1.JoinResponse\x12\x36\n\x05Leave\x12\x15.rlps.v1.LeaveRequest\x1a\x16.rlps.v1.LeaveResponse\x12;\n\x0cPushGradient\x12\x12.rlps.v1.PushChunk\x1a\x15.rlps.v1.PushResponse(\x01\x12\x39\n\x0bPullWeights\x12\x14.rlps.v1.PullRequest\x1a\x12.rlps.v1.PullChunk0\x01\x12<\n\tGetStatus\x12\x16.rlps.v1.StatusRequest\x1a\x17.rlps.v1.StatusResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'rlps.v1.parameter_server_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_LIMITS']._serialized_start=1810
-  _globals['_LIMITS']._serialized_end=1862
-  _globals['_DTYPE']._serialized_start=1864
-  _globals['_DTYPE']._serialized_end=1947
-  _globals['_TENSORROLE']._serialized_start=1949
-  _globals['_TENSORROLE']._serialized_end=1991
-  _globals['_UPDATEKIND']._serialized_start=1993
-  _globals['_UPDATEKIND']._serialized_end=2077
+  _globals['_LIMITS']._serialized_start=1831
+  _globals['_LIMITS']._serialized_end=1883
+  _globals['_DTYPE']._serialized_start=1885
+  _globals['_DTYPE']._serialized_end=1968
+  _globals['_TENSORROLE']._serialized_start=1970
+  _globals['_TENSORROLE']._serialized_end=2012
+  _globals['_UPDATEKIND']._serialized_start=2014
+  _globals['_UPDATEKIND']._serialized_end=2098
   _globals['_TENSORSPEC']._serialized_start=43
   _globals['_TENSORSPEC']._serialized_end=150
   _globals['_JOINREQUEST']._serialized_start=152
@@ -52,25 +52,25 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_LEAVERESPONSE']._serialized_start=673
   _globals['_LEAVERESPONSE']._serialized_end=688
   _globals['_PUSHHEADER']._serialized_start=691
-  _globals['_PUSHHEADER']._serialized_end=882
-  _globals['_PUSHCHUNK']._serialized_start=884
-  _globals['_PUSHCHUNK']._serialized_end=961
-  _globals['_PUSHRESPONSE']._serialized_start=963
-  _globals['_PUSHRESPONSE']._serialized_end=1033
-  _globals['_PULLREQUEST']._serialized_start=1035
-  _globals['_PULLREQUEST']._serialized_end=1088
-  _globals['_PULLHEADER']._serialized_start=1090
-  _globals['_PULLHEADER']._serialized_end=1178
-  _globals['_PULLCHUNK']._serialized_start=1180
-  _globals['_PULLCHUNK']._serialized_end=1257
-  _globals['_STATUSREQUEST']._serialized_start=1259
-  _globals['_STATUSREQUEST']._serialized_end=1274
-  _globals['_WORKERWEIGHT']._serialized_start=1276
-  _globals['_WORKERWEIGHT']._serialized_end=1398
-  _globals['_WORKERINFO']._serialized_start=1400
-  _globals['_WORKERINFO']._serialized_end=1512
-  _globals['_STATUSRESPONSE']._serialized_start=1515
-  _globals['_STATUSRESPONSE']._serialized_end=1808
-  _globals['_PARAMETERSERVER']._serialized_start=2080
-  _globals['_PARAMETERSERVER']._serialized_end=2388
+  _globals['_PUSHHEADER']._serialized_end=903
+  _globals['_PUSHCHUNK']._serialized_start=905
+  _globals['_PUSHCHUNK']._serialized_end=982
+  _globals['_PUSHRESPONSE']._serialized_start=984
+  _globals['_PUSHRESPONSE']._serialized_end=1054
+  _globals['_PULLREQUEST']._serialized_start=1056
+  _globals['_PULLREQUEST']._serialized_end=1109
+  _globals['_PULLHEADER']._serialized_start=1111
+  _globals['_PULLHEADER']._serialized_end=1199
+  _globals['_PULLCHUNK']._serialized_start=1201
+  _globals['_PULLCHUNK']._serialized_end=1278
+  _globals['_STATUSREQUEST']._serialized_start=1280
+  _globals['_STATUSREQUEST']._serialized_end=1295
+  _globals['_WORKERWEIGHT']._serialized_start=1297
+  _globals['_WORKERWEIGHT']._serialized_end=1419
+  _globals['_WORKERINFO']._serialized_start=1421
+  _globals['_WORKERINFO']._serialized_end=1533
+  _globals['_STATUSRESPONSE']._serialized_start=1536
+  _globals['_STATUSRESPONSE']._serialized_end=1829
+  _globals['_PARAMETERSERVER']._serialized_start=2101
+  _globals['_PARAMETERSERVER']._serialized_end=2409
 # @@protoc_insertion_point(module_scope)

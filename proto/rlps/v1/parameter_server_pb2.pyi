@@ -116,7 +116,7 @@ class LeaveResponse(_message.Message):
     def __init__(self) -> None: ...
 
 class PushHeader(_message.Message):
-    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps")
+    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps", "total_bytes")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
@@ -125,6 +125,7 @@ class PushHeader(_message.Message):
     KIND_FIELD_NUMBER: _ClassVar[int]
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     version: int
     reward: float
@@ -133,7 +134,8 @@ class PushHeader(_message.Message):
     kind: UpdateKind
     tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
     env_steps: int
-    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ...) -> None: ...
+    total_bytes: int
+    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ..., total_bytes: _Optional[int] = ...) -> None: ...
 
 class PushChunk(_message.Message):
     __slots__ = ("header", "data")
