@@ -27,6 +27,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rlps", description="rlps: a parameter server for distributed RL")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     name = argv[0] if argv and argv[0] in COMMANDS else None
+    if name:
+        mod = importlib.import_module(COMMANDS[name][0])
+        if hasattr(mod, "run_argv"):  # the subcommand parses its own arguments (e.g. --config files)
+            return int(mod.run_argv(argv[1:]) or 0)
     for cmd, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(cmd, help=help_text, description=help_text,
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)

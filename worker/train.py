@@ -1,0 +1,318 @@
+"""`rlps train`: a parameter server and N worker processes on this machine, trained to a target.
+
+The server runs in this process (its own event-loop thread) so that every
+closed round reaches the progress view and the stop rule directly; the workers
+are ordinary `rlps worker` processes, exactly as in a cluster. The run folder
+`runs/<name>/` receives:
+
+    settings.json      every flag of the run
+    rounds.jsonl       one line per round (docs/round-log.md)
+    checkpoints/       the server's checkpoints (safetensors)
+    final.safetensors  the last weights, optimizer state and settings
+    reward_curve.png   mean reward per round against environment steps
+    done.json          why and when the run stopped (written last)
+    worker-<i>.log     each worker's output
+
+Stop rule: the mean of `reward_mean` over the last `--target-window` rounds
+reaches `--target-reward` (default: the environment's reward_threshold, 475
+for CartPole-v1), or a budget (`--max-rounds`, `--max-env-steps`,
+`--max-seconds`) runs out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from rlps.cliutil import env_default
+from rlps.server import checkpoint
+from rlps.server.app import ServerConfig, ServerHandle
+from rlps.server.cli import add_barrier_arguments, settings_from
+from rlps.server.core import RoundRecord
+
+#: Worker flags that `rlps train` sets itself.
+_WORKER_EXCLUDE = {"--server", "--name", "--seed", "--metrics-port", "--token", "--tls-ca", "--tls-client-cert",
+                   "--tls-client-key", "--max-rounds", "--quiet", "--timeout", "--pull-timeout", "--push-timeout"}
+
+
+def _worker_cli():
+    from rlps.worker import cli as worker_cli  # imports torch and gymnasium: only when training
+
+    return worker_cli
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("run")
+    g.add_argument("--config", default=None,
+                   help="TOML, YAML or JSON file of flag values (keys as flag names, - or _); flags given on "
+                        "the command line win")
+    g.add_argument("--name", default=env_default("run_name", None),
+                   help="run name (default <env>-<aggregator>-seed<seed>-<time>)")
+    g.add_argument("--run-dir", default=env_default("run_dir", None), help="run folder (default runs/<name>)")
+    g.add_argument("--target-reward", type=float, default=env_default("target_reward", None),
+                   help="stop when the mean reward over --target-window rounds reaches this "
+                        "(default: the environment's reward_threshold)")
+    g.add_argument("--target-window", type=int, default=env_default("target_window", 10),
+                   help="rounds averaged for the stop rule")
+    g.add_argument("--max-rounds", type=int, default=env_default("max_rounds", 2000), help="round budget (0: none)")
+    g.add_argument("--max-env-steps", type=int, default=env_default("max_env_steps", 0),
+                   help="environment-step budget over all workers (0: none)")
+    g.add_argument("--max-seconds", type=float, default=env_default("max_seconds", 0.0),
+                   help="wall-clock budget (0: none)")
+    g.add_argument("--progress", action=argparse.BooleanOptionalAction, default=env_default("progress", True),
+                   help="live progress view in the terminal")
+    g.add_argument("--port", type=int, default=env_default("port", 0), help="server gRPC port (0: any free port)")
+    g.add_argument("--metrics-port", type=int, default=env_default("metrics_port", 0),
+                   help="server Prometheus port (0: off)")
+    g.add_argument("--checkpoint-interval", type=int, default=env_default("checkpoint_interval", 50),
+                   help="server checkpoint every N rounds")
+    add_barrier_arguments(p)
+    _worker_cli().add_arguments(p.add_argument_group("worker"), exclude=_WORKER_EXCLUDE)
+
+
+def _load_config(path: str) -> dict[str, Any]:
+    text = Path(path).read_text()
+    if path.endswith(".toml"):
+        import tomllib
+
+        data = tomllib.loads(text)
+    elif path.endswith((".yaml", ".yml")):
+        import yaml
+
+        data = yaml.safe_load(text) or {}
+    else:
+        data = json.loads(text)
+    if not isinstance(data, dict):
+        raise SystemExit(f"{path}: expected a mapping of flag names to values")
+    return {k.replace("-", "_"): v for k, v in data.items()}
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    """Parse `rlps train` flags, with --config values as defaults under the command line."""
+    p = argparse.ArgumentParser(prog="rlps train")
+    add_arguments(p)
+    pre, _ = p.parse_known_args(argv)
+    if pre.config:
+        cfg = _load_config(pre.config)
+        known = {a.dest for a in p._actions}
+        unknown = sorted(set(cfg) - known)
+        if unknown:
+            raise SystemExit(f"{pre.config}: unknown settings {', '.join(unknown)}")
+        p.set_defaults(**{k: json.dumps(v) if k == "env_kwargs" and not isinstance(v, str) else v
+                          for k, v in cfg.items()})
+    return p.parse_args(argv)
+
+
+def worker_argv(args: argparse.Namespace) -> list[str]:
+    """The worker flags of this run, as `rlps worker` arguments."""
+    p = argparse.ArgumentParser()
+    _worker_cli().add_arguments(p, exclude=_WORKER_EXCLUDE)
+    out: list[str] = []
+    for action in p._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        value = getattr(args, action.dest, None)
+        if value is None:
+            continue
+        flag = action.option_strings[0]
+        if isinstance(action, argparse.BooleanOptionalAction):
+            out.append(flag if value else "--no-" + flag[2:])
+        else:
+            out += [flag, str(value)]
+    return out
+
+
+def default_target(env_id: str, env_kwargs: str) -> float | None:
+    import gymnasium as gym
+
+    spec = gym.spec(env_id)
+    return spec.reward_threshold
+
+
+class Run:
+    """One local training run: server thread, worker processes, stop rule, run folder."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        self.name = args.name or f"{args.env}-{args.aggregator}-seed{args.seed}-{stamp}"
+        self.dir = Path(args.run_dir or Path("runs") / self.name)
+        self.target = args.target_reward if args.target_reward is not None else default_target(
+            args.env, args.env_kwargs)
+        self.recent: collections.deque[float] = collections.deque(maxlen=max(1, args.target_window))
+        self.stop = threading.Event()
+        self.reason = ""
+        self.last: RoundRecord | None = None
+        self.t0 = time.monotonic()
+        self.procs: list[subprocess.Popen] = []
+        self.progress = None
+        self.task = None
+
+    # ------------------------------------------------------------ round events
+    def on_round(self, r: RoundRecord) -> None:
+        self.last = r
+        self.recent.append(r.reward_mean)
+        running = sum(self.recent) / len(self.recent)
+        a = self.args
+        if self.target is not None and len(self.recent) == self.recent.maxlen and running >= self.target:
+            self._finish(f"target reward {self.target:g} reached (mean {running:.1f} over {len(self.recent)} rounds)")
+        elif a.max_rounds and r.version >= a.max_rounds:
+            self._finish(f"round budget {a.max_rounds} used")
+        elif a.max_env_steps and r.env_steps >= a.max_env_steps:
+            self._finish(f"env-step budget {a.max_env_steps} used")
+        if self.progress is not None:
+            elapsed = time.monotonic() - self.t0
+            self.progress.update(self.task, completed=self._fraction(r, elapsed), round=r.round, version=r.version,
+                                 reward=r.reward_mean, running=running, sps=r.env_steps / max(elapsed, 1e-9),
+                                 steps=r.env_steps)
+
+    def _fraction(self, r: RoundRecord, elapsed: float) -> float:
+        """Share of the tightest budget used, for the bar and its time-left estimate."""
+        a = self.args
+        parts = [r.version / a.max_rounds if a.max_rounds else 0.0,
+                 r.env_steps / a.max_env_steps if a.max_env_steps else 0.0,
+                 elapsed / a.max_seconds if a.max_seconds else 0.0]
+        return min(1.0, max(parts)) * 1000
+
+    def _finish(self, reason: str) -> None:
+        if not self.stop.is_set():
+            self.reason = reason
+            self.stop.set()
+
+    # ------------------------------------------------------------------- run
+    def run(self) -> int:
+        a = self.args
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "done.json").unlink(missing_ok=True)
+        (self.dir / "rounds.jsonl").unlink(missing_ok=True)
+        shutil.rmtree(self.dir / "checkpoints", ignore_errors=True)
+        settings = {k: v for k, v in vars(a).items() if k != "config"}
+        settings.update(name=self.name, target_reward=self.target)
+        (self.dir / "settings.json").write_text(json.dumps(settings, indent=2, sort_keys=True))
+        cfg = ServerConfig(settings_from(a), host="127.0.0.1", port=a.port, metrics_port=a.metrics_port,
+                           checkpoint_dir=str(self.dir / "checkpoints"), checkpoint_interval=a.checkpoint_interval,
+                           round_log=str(self.dir / "rounds.jsonl"))
+        server = ServerHandle(cfg).start()
+        server.call(lambda: server.core.listeners.append(self.on_round))
+        try:
+            self._start_workers(server.address)
+            self._wait()
+        finally:
+            self._stop_workers()
+            server.stop()
+        return self._write_results(server)
+
+    def _start_workers(self, address: str) -> None:
+        argv = worker_argv(self.args)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for i in range(self.args.workers):
+            log = open(self.dir / f"worker-{i}.log", "w")
+            cmd = [sys.executable, "-m", "rlps.cli", "worker", "--server", address, "--name", f"worker-{i}",
+                   "--seed", str(self.args.seed), *argv]
+            self.procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                               start_new_session=True))
+
+    def _wait(self) -> None:
+        a = self.args
+        progress_cm = None
+        if a.progress:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self.progress = Progress(
+                TextColumn("[bold]{task.description}"), BarColumn(),
+                TextColumn("round {task.fields[round]:>5} v{task.fields[version]:<5}"),
+                TextColumn("reward {task.fields[reward]:8.1f} (running {task.fields[running]:7.1f}"
+                           f"{' / ' + format(self.target, 'g') if self.target is not None else ''})"),
+                TextColumn("{task.fields[steps]:>9,} steps {task.fields[sps]:7,.0f}/s"),
+                TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), refresh_per_second=4)
+            self.task = self.progress.add_task(f"{a.env} {a.aggregator} x{a.workers}", total=1000, round=0,
+                                               version=0, reward=0.0, running=0.0, sps=0.0, steps=0)
+            progress_cm = self.progress
+            progress_cm.__enter__()
+        try:
+            while not self.stop.wait(1.0 if not a.max_seconds else min(1.0, a.max_seconds)):
+                if a.max_seconds and time.monotonic() - self.t0 >= a.max_seconds:
+                    self._finish(f"time budget {a.max_seconds:g} s used")
+                dead = [p for p in self.procs if p.poll() is not None]
+                if len(dead) == len(self.procs):
+                    self._finish("every worker exited (see worker-*.log)")
+        except KeyboardInterrupt:
+            self._finish("interrupted")
+        finally:
+            if progress_cm is not None:
+                progress_cm.__exit__(None, None, None)
+
+    def _stop_workers(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 15
+        for p in self.procs:
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def _write_results(self, server: ServerHandle) -> int:
+        ckpt = checkpoint.latest(self.dir / "checkpoints")
+        if ckpt is not None:
+            shutil.copyfile(ckpt, self.dir / "final.safetensors")
+        try:
+            plot_rewards(self.dir / "rounds.jsonl", self.dir / "reward_curve.png", self.target, self.name)
+        except Exception as e:  # a plot must never lose the run's data
+            print(f"reward curve not written: {e}", file=sys.stderr)
+        r = self.last
+        solved = self.reason.startswith("target")
+        done = {"name": self.name, "reason": self.reason, "solved": solved, "seconds": time.monotonic() - self.t0,
+                "rounds": r.version if r else 0, "env_steps": r.env_steps if r else 0,
+                "final_reward_mean": r.reward_mean if r else None,
+                "running_reward": sum(self.recent) / len(self.recent) if self.recent else None,
+                "target_reward": self.target, "worker_exit_codes": [p.returncode for p in self.procs]}
+        (self.dir / "done.json").write_text(json.dumps(done, indent=2))
+        print(f"{self.name}: {self.reason}; {done['rounds']} rounds, {done['env_steps']:,} env steps, "
+              f"{done['seconds']:.1f} s -> {self.dir}")
+        return 0 if r is not None else 1
+
+
+def plot_rewards(rounds_path: Path, out: Path, target: float | None, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in rounds_path.read_text().splitlines() if line.strip()]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if rows:
+        steps = [r["env_steps"] for r in rows]
+        ax.plot(steps, [r["reward_mean"] for r in rows], lw=0.8, alpha=0.5, label="round mean reward")
+        best = [max(w["reward"] for w in r["workers"]) for r in rows]
+        ax.plot(steps, best, lw=0.6, alpha=0.4, label="best worker")
+    if target is not None:
+        ax.axhline(target, ls="--", color="grey", lw=0.8, label=f"target {target:g}")
+    ax.set_xlabel("environment steps (all workers)")
+    ax.set_ylabel("mean episodic return")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    return Run(args).run()
+
+
+def run_argv(argv: list[str]) -> int:
+    """Entry point of `rlps train ARGS` (parses --config itself)."""
+    return Run(parse(argv)).run()
