@@ -25,9 +25,8 @@ from rlps.channel import SERVER_OPTIONS
 from rlps.server import checkpoint
 from rlps.server.core import ParameterServerCore, RoundRecord, Settings
 from rlps.server.metrics import ServerMetrics
-from rlps.server.servicer import ParameterServerServicer
+from rlps.server.servicer import ParameterServerServicer, add_to_server
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 
 log = logging.getLogger("rlps.server")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["ParameterServer"].full_name
@@ -98,8 +97,7 @@ class ParameterServer:
 
     async def start(self) -> None:
         server = grpc.aio.server(options=SERVER_OPTIONS)
-        pb_grpc.add_ParameterServerServicer_to_server(
-            ParameterServerServicer(self.core, token=self.cfg.token), server)
+        add_to_server(ParameterServerServicer(self.core, token=self.cfg.token), server)
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         reflection.enable_server_reflection(

@@ -19,7 +19,7 @@ from rlps.server import errors
 from rlps.server.core import ParameterServerCore
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import DEFAULT_CHUNK_BYTES
+from rlps.wire import DEFAULT_CHUNK_BYTES, chunk_data, chunk_decoder, encode_chunk
 
 
 def _handled(method: str, streaming_response: bool = False):
@@ -117,14 +117,15 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         except StopAsyncIteration:
             raise errors.InvalidUpdate("empty push stream: the first message must be a PushHeader",
                                        "no_header") from None
-        if first.WhichOneof("payload") != "header":
+        if chunk_data(first) is not None or first.WhichOneof("payload") != "header":
             raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
 
-        async def data() -> AsyncIterator[bytes]:
+        async def data() -> AsyncIterator[memoryview]:
             async for msg in stream:
-                if msg.WhichOneof("payload") != "data":
+                chunk = chunk_data(msg)
+                if chunk is None:
                     raise errors.InvalidUpdate("a second PushHeader inside one push", "invalid")
-                yield msg.data
+                yield chunk
 
         return await self.core.push(first.header, data())
 
@@ -136,4 +137,31 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         view = memoryview(snapshot)
         step = self.chunk_bytes
         for pos in range(0, len(snapshot), step):
-            yield pb.PullChunk(data=view[pos:pos + step].tobytes())
+            yield view[pos:pos + step]  # encode_chunk writes it as a PullChunk.data
+
+
+def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server) -> None:
+    """Register the service with the fast chunk codec on the two streaming calls.
+
+    Wire-compatible with the generated code: the same method names and message
+    encodings, only fewer copies (rlps.wire.encode_chunk / chunk_decoder).
+    """
+    handlers = {
+        "Join": grpc.unary_unary_rpc_method_handler(
+            servicer.Join, request_deserializer=pb.JoinRequest.FromString,
+            response_serializer=pb.JoinResponse.SerializeToString),
+        "Leave": grpc.unary_unary_rpc_method_handler(
+            servicer.Leave, request_deserializer=pb.LeaveRequest.FromString,
+            response_serializer=pb.LeaveResponse.SerializeToString),
+        "GetStatus": grpc.unary_unary_rpc_method_handler(
+            servicer.GetStatus, request_deserializer=pb.StatusRequest.FromString,
+            response_serializer=pb.StatusResponse.SerializeToString),
+        "PushGradient": grpc.stream_unary_rpc_method_handler(
+            servicer.PushGradient, request_deserializer=chunk_decoder(pb.PushChunk),
+            response_serializer=pb.PushResponse.SerializeToString),
+        "PullWeights": grpc.unary_stream_rpc_method_handler(
+            servicer.PullWeights, request_deserializer=pb.PullRequest.FromString,
+            response_serializer=encode_chunk),
+    }
+    name = pb.DESCRIPTOR.services_by_name["ParameterServer"].full_name
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(name, handlers),))

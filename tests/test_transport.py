@@ -195,3 +195,24 @@ def test_generated_code_is_current(tmp_path):
                     str(proto / "rlps/v1/parameter_server.proto")], check=True, timeout=120)
     for name in ("parameter_server_pb2.py", "parameter_server_pb2_grpc.py", "parameter_server_pb2.pyi"):
         assert (tmp_path / "rlps/v1" / name).read_bytes() == (proto / "rlps/v1" / name).read_bytes(), name
+
+
+def test_fast_chunk_codec_is_wire_compatible(make_server):
+    """The hand-written chunk framing equals protobuf's, both ways, and plain generated stubs interoperate."""
+    from rlps.v1 import parameter_server_pb2 as pb
+    from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
+    from rlps.wire import chunk_data, chunk_decoder, encode_chunk
+
+    for n in (0, 1, 127, 128, 300, 70_000):
+        raw = bytes(range(256)) * (n // 256) + bytes(n % 256)
+        assert encode_chunk(memoryview(raw)) == pb.PushChunk(data=raw).SerializeToString()
+        assert bytes(chunk_data(chunk_decoder(pb.PullChunk)(pb.PullChunk(data=raw).SerializeToString()))) == raw
+    hdr = pb.PullChunk(header=pb.PullHeader(version=3, total_bytes=9))
+    assert chunk_decoder(pb.PullChunk)(hdr.SerializeToString()) == hdr
+    s = make_server(workers=1, aggregator="sum")
+    init = model(sizes=((700_000,),))  # 2.8 MB: two chunks
+    clients(s, 1, init)
+    with grpc.insecure_channel(s.address, options=[("grpc.max_receive_message_length", 8 << 20)]) as ch:
+        msgs = list(pb_grpc.ParameterServerStub(ch).PullWeights(pb.PullRequest(min_version=0), timeout=10))
+    assert msgs[0].header.total_bytes == init["t0"].nbytes
+    assert b"".join(m.data for m in msgs[1:]) == init["t0"].tobytes()

@@ -22,8 +22,8 @@ import numpy as np
 from rlps.channel import CLIENT_OPTIONS
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, ROLE_NAMES, Spec, iter_chunks, payload_views,
-                       specs_of, split)
+from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, ROLE_NAMES, Spec, chunk_data, chunk_decoder,
+                       encode_chunk, iter_chunks, payload_views, specs_of, split)
 
 log = logging.getLogger("rlps.client")
 T = TypeVar("T")
@@ -116,6 +116,13 @@ class ParameterServerClient:
         else:
             self._channel = grpc.insecure_channel(self.target, options=CLIENT_OPTIONS)
         self._stub = pb_grpc.ParameterServerStub(self._channel)
+        # The two streaming calls use the fast chunk codec (wire-compatible, fewer copies).
+        self._push = self._channel.stream_unary(
+            "/rlps.v1.ParameterServer/PushGradient", request_serializer=encode_chunk,
+            response_deserializer=pb.PushResponse.FromString)
+        self._pull = self._channel.unary_stream(
+            "/rlps.v1.ParameterServer/PullWeights", request_serializer=pb.PullRequest.SerializeToString,
+            response_deserializer=chunk_decoder(pb.PullChunk))
 
     def close(self) -> None:
         if self._channel is not None:
@@ -185,18 +192,19 @@ class ParameterServerClient:
         deadline = timeout if timeout is not None else self.pull_timeout
 
         def once() -> Weights:
-            stream = self._stub.PullWeights(pb.PullRequest(worker_id=self.worker_id or "", min_version=min_version),
-                                            timeout=deadline, metadata=self._metadata)
+            stream = self._pull(pb.PullRequest(worker_id=self.worker_id or "", min_version=min_version),
+                                timeout=deadline, metadata=self._metadata)
             header: pb.PullHeader | None = None
             buf = bytearray()
             pos = 0
             for msg in stream:
-                if msg.WhichOneof("payload") == "header":
+                data = chunk_data(msg)
+                if data is None:
                     header = msg.header
                     buf = bytearray(header.total_bytes)
                 else:
-                    n = len(msg.data)
-                    buf[pos:pos + n] = msg.data
+                    n = len(data)
+                    buf[pos:pos + n] = data
                     pos += n
             if header is None or pos != header.total_bytes:
                 raise RlpsClientError(grpc.StatusCode.DATA_LOSS,
@@ -220,12 +228,11 @@ class ParameterServerClient:
                                    tensors=[s.to_proto() for s in specs], env_steps=int(env_steps),
                                    total_bytes=sum(len(v) for v in views))
 
-            def messages() -> Iterator[pb.PushChunk]:
+            def messages() -> Iterator[pb.PushChunk | memoryview | bytes]:
                 yield pb.PushChunk(header=header)
-                for chunk in iter_chunks(views, self.chunk_bytes):
-                    yield pb.PushChunk(data=chunk)
+                yield from iter_chunks(views, self.chunk_bytes)  # encode_chunk frames them as data chunks
 
-            r = self._stub.PushGradient(messages(), timeout=self.push_timeout, metadata=self._metadata)
+            r = self._push(messages(), timeout=self.push_timeout, metadata=self._metadata)
             return PushResult(r.round, r.next_version, r.duplicate)
 
         try:

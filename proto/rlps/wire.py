@@ -138,11 +138,13 @@ def payload_views(specs: Sequence[Spec], tensors: Mapping[str, object]) -> list[
     return views
 
 
-def iter_chunks(views: Sequence[memoryview | bytes], chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> Iterator[bytes]:
+def iter_chunks(views: Sequence[memoryview | bytes],
+                chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> Iterator[bytes | memoryview]:
     """Cut the concatenation of `views` into chunks of exactly chunk_bytes (the last shorter).
 
     Small tensors are packed together so that a model with many tiny tensors
-    still travels in a few large messages.
+    still travels in a few large messages; a chunk inside one tensor is a
+    zero-copy memoryview (encode_chunk copies it once into the message).
     """
     if not 0 < chunk_bytes <= CHUNK_LIMIT:
         raise ValueError(f"chunk_bytes must be in (0, {CHUNK_LIMIT}]")
@@ -157,10 +159,10 @@ def iter_chunks(views: Sequence[memoryview | bytes], chunk_bytes: int = DEFAULT_
             size += take
             pos += take
             if size == chunk_bytes:
-                yield pending[0].tobytes() if len(pending) == 1 else b"".join(pending)
+                yield pending[0] if len(pending) == 1 else b"".join(pending)
                 pending, size = [], 0
     if size:
-        yield pending[0].tobytes() if len(pending) == 1 else b"".join(pending)
+        yield pending[0] if len(pending) == 1 else b"".join(pending)
 
 
 def split(specs: Sequence[Spec], buffer: bytes | bytearray | memoryview) -> dict[str, np.ndarray]:
@@ -170,3 +172,60 @@ def split(specs: Sequence[Spec], buffer: bytes | bytearray | memoryview) -> dict
         s.name: np.frombuffer(buffer, dtype=s.numpy_dtype, count=s.numel, offset=offs[i]).reshape(s.shape)
         for i, s in enumerate(specs)
     }
+
+
+# ---------------------------------------------------------------- fast chunk codec
+# PushChunk and PullChunk carry their bytes in field 2. On the wire a data chunk is
+# just tag 0x12, a varint length and the bytes, so building and parsing a protobuf
+# message per chunk (three copies of every byte) is avoidable: these functions
+# write and read that form directly and stay wire-compatible with any protobuf
+# implementation. Anything else (headers, or a peer's unusual but valid
+# encoding) goes through protobuf.
+_DATA_TAG = 0x12
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def encode_chunk(item) -> bytes:
+    """Serializer for a stream of chunk messages: raw bytes/memoryview -> a data chunk."""
+    if isinstance(item, (bytes, bytearray, memoryview)):
+        return b"".join((b"\x12", _varint(len(item)), item))
+    return item.SerializeToString()
+
+
+def chunk_decoder(message_cls):
+    """Deserializer: a plain data chunk -> memoryview of its bytes (no copy); else the message."""
+    def decode(data: bytes):
+        if data[:1] == b"\x12":
+            n, shift, pos = 0, 0, 1
+            while pos < len(data):
+                b = data[pos]
+                pos += 1
+                n |= (b & 0x7F) << shift
+                shift += 7
+                if not b & 0x80:
+                    break
+            if pos + n == len(data):
+                return memoryview(data)[pos:]
+        return message_cls.FromString(data)
+
+    return decode
+
+
+def chunk_data(item) -> memoryview | None:
+    """The bytes of a decoded chunk (fast or protobuf form), or None for a header."""
+    if isinstance(item, memoryview):
+        return item
+    if item.WhichOneof("payload") == "data":
+        return memoryview(item.data)
+    return None
