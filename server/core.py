@@ -237,6 +237,10 @@ class ParameterServerCore:
             if await asyncio.shield(previous.done):
                 return self._ack(version, duplicate=True)
         if version != self.model.version or self._closing:
+            if not member.active:
+                # A dropped straggler that pushes late is alive: wait for it again.
+                member.active = True
+                self._update_active_gauge()
             if version > self.model.version:
                 raise errors.StaleVersion(
                     f"version {version} is from the future: the open round is {self.model.version}",

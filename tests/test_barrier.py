@@ -79,11 +79,11 @@ def test_timeout_with_quorum_drops_the_straggler(make_server):
     t1 = time.monotonic()
     push_all(cs[:2], 1, init)
     assert time.monotonic() - t1 < 0.9
-    # ... until it joins (or pushes) again; its stale push is refused.
+    # ... until it pushes (or joins) again: its late push is refused, but it is waited for again.
     with pytest.raises(StalePushError, match="stale"):
         cs[2].push(0, grads(init, 1), reward=0, loss=1)
-    cs[2].join(init)
-    out = push_all(cs, 2, init, order=[2, 0, 1])
+    assert cs[0].status().active_workers == 3
+    out = push_all(cs, 2, init, order=[0, 1, 2])
     assert out[0].version == 3 and cs[0].status().active_workers == 3
 
 
