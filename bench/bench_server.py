@@ -60,6 +60,15 @@ class Server:
         self.proc.wait(30)
 
 
+def joined(server: Server, prefix: str, k: int, init: dict) -> list[ParameterServerClient]:
+    """k joined clients; the first proposes the initial weights."""
+    cs = [ParameterServerClient(server.address, name=f"{prefix}{i}") for i in range(k)]
+    for c in cs:
+        c.join(init)
+    cs[0].propose_initial(init)
+    return cs
+
+
 def raw_tcp_gbps(nbytes: int, reps: int) -> float:
     """Loopback TCP: sendall of nbytes into a receiver that reads into a preallocated buffer."""
     payload = np.ones(nbytes, np.uint8).tobytes()
@@ -126,10 +135,7 @@ def barrier_overhead(workers: int = 8, rounds: int = 200, params: int = 9_000) -
     init = {"w": np.zeros(params, np.float32)}
     server = Server(workers=workers, aggregator="l-weighted", optimizer="adam")
     try:
-        cs = [ParameterServerClient(server.address, name=f"b{i}") for i in range(workers)]
-        for c in cs:
-            c.join(init)
-        cs[0].propose_initial(init)
+        cs = joined(server, "b", workers, init)
         grads = [{"w": np.full(params, i + 1.0, np.float32)} for i in range(workers)]
         overheads = []
         pool = ThreadPoolExecutor(workers)
@@ -170,10 +176,7 @@ def peak_memory(workers: int, size_mb: int = 40) -> float:
     grad = {"w": np.ones(n, np.float32)}
     server = Server(workers=workers, aggregator="r-weighted", optimizer="adam")
     try:
-        cs = [ParameterServerClient(server.address, name=f"m{i}") for i in range(workers)]
-        for c in cs:
-            c.join(init)
-        cs[0].propose_initial(init)
+        cs = joined(server, "m", workers, init)
         with ThreadPoolExecutor(workers) as ex:
             list(ex.map(lambda i: (cs[i].push(0, grad, reward=float(i), loss=1.0), cs[i].pull(1)), range(workers)))
         return server.peak_rss_mb()
