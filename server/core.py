@@ -464,7 +464,7 @@ class ParameterServerCore:
     # ------------------------------------------------------------------ layout
     def _set_layout(self, specs: list[Spec]) -> None:
         self.model.set_layout(specs)
-        self.sums = RoundSums(specs, weighted=True)
+        self.sums = RoundSums(specs, weighted=self.rule.scored)
         self._staging = bytearray(sum(s.nbytes for s in specs))
 
     def _parse_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:

@@ -38,6 +38,8 @@ class Rule(ABC):
     """An aggregation rule: sum_i w_i g_i with w_i = alpha * score(u_i) + beta."""
 
     name: ClassVar[str] = ""
+    #: Whether the weights depend on the pushes' scores (False: S1 is never needed).
+    scored: ClassVar[bool] = True
     #: What the workers push: "gradient" (an optimizer step follows) or
     #: "parameters" (the merged tensors become the new weights).
     update_kind: ClassVar[str] = "gradient"
@@ -95,6 +97,8 @@ def _shares(scores: Sequence[float]) -> tuple[float, float]:
 class BaselineSum(Rule):
     """Baseline-sum: g = sum_i g_i, i.e. w_i = 1."""
 
+    scored = False
+
     def coefficients(self, scores, h):
         return 0.0, 1.0
 
@@ -102,6 +106,8 @@ class BaselineSum(Rule):
 @register("avg")
 class BaselineAvg(Rule):
     """Baseline-avg: g = (1/k) sum_i g_i, i.e. w_i = 1/k."""
+
+    scored = False
 
     def coefficients(self, scores, h):
         return 0.0, 1.0 / len(scores)
