@@ -1,0 +1,122 @@
+# rlps on one Docker host: a parameter server, N workers and (profile
+# "monitoring") Prometheus + Grafana.
+#
+#   docker compose up -d --build                       # server + 3 workers (CartPole-v1, l-weighted)
+#   RLPS_WORKERS=5 docker compose up -d                # 5 workers; the server's barrier waits for 5
+#   docker compose --profile monitoring up -d          # + Prometheus :9090 and Grafana :3000
+#   docker compose logs -f parameter-server
+#   docker compose down          # keeps the checkpoint volume; `down -v` forgets the run
+#
+# Settings come from the environment (or an .env file next to this file); each
+# RLPS_* variable is the matching `rlps server` / `rlps worker` flag.
+# `--scale worker=N` also works, but set RLPS_WORKERS=N as well so the barrier
+# size matches (a barrier larger than the workers closes each round only at the
+# barrier timeout).
+
+x-rlps-image: &rlps-image
+  image: ${RLPS_IMAGE:-rlps:latest}
+  init: true                       # forwards SIGTERM, reaps children
+  read_only: true                  # as in deploy/k8s: only /tmp and the volumes are writable
+  tmpfs: [/tmp]
+
+services:
+  parameter-server:
+    <<: *rlps-image
+    build:
+      context: .
+      dockerfile: deploy/Dockerfile
+      args:
+        BASE_IMAGE: ${RLPS_BASE_IMAGE:-python:3.11-slim-bookworm}
+        WHEELS: ${RLPS_WHEELS:-}
+    command:
+      - server
+      - --checkpoint-dir
+      - /var/lib/rlps/checkpoints
+      - --resume
+      - --round-log
+      - /var/lib/rlps/checkpoints/rounds.jsonl
+    environment:
+      RLPS_HOST: 0.0.0.0
+      RLPS_PORT: "50051"
+      RLPS_METRICS_PORT: "9100"
+      RLPS_WORKERS: ${RLPS_WORKERS:-3}
+      RLPS_MIN_WORKERS: ${RLPS_MIN_WORKERS:-1}
+      RLPS_BARRIER_TIMEOUT: ${RLPS_BARRIER_TIMEOUT:-30}
+      RLPS_AGGREGATOR: ${RLPS_AGGREGATOR:-l-weighted}
+      RLPS_SEED: ${RLPS_SEED:-0}
+      RLPS_CHECKPOINT_INTERVAL: ${RLPS_CHECKPOINT_INTERVAL:-1}
+    volumes:
+      - checkpoints:/var/lib/rlps/checkpoints
+    ports:
+      - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${RLPS_GRPC_HOST_PORT:-50051}:50051
+      - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${RLPS_METRICS_HOST_PORT:-9100}:9100
+    healthcheck:
+      test: ["CMD", "/opt/rlps/bin/python", "/opt/rlps/bin/rlps-healthcheck"]
+      interval: 5s
+      timeout: 4s
+      retries: 5
+      start_period: 60s
+    restart: unless-stopped
+
+  worker:
+    <<: *rlps-image
+    command: ["worker"]
+    environment:
+      RLPS_SERVER: parameter-server:50051
+      RLPS_ENV: ${RLPS_ENV:-CartPole-v1}
+      RLPS_NET: ${RLPS_NET:-small}
+      RLPS_METRICS_PORT: "9100"
+      OMP_NUM_THREADS: ${RLPS_TORCH_THREADS:-1}
+    depends_on:
+      parameter-server:
+        condition: service_healthy
+    deploy:
+      replicas: ${RLPS_WORKERS:-3}
+    healthcheck:
+      test: ["CMD", "/opt/rlps/bin/python", "/opt/rlps/bin/rlps-healthcheck"]
+      interval: 10s
+      timeout: 4s
+      retries: 3
+      start_period: 60s
+    restart: unless-stopped
+
+  prometheus:
+    image: ${PROMETHEUS_IMAGE:-prom/prometheus:v2.53.0}
+    profiles: ["monitoring"]
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=${PROMETHEUS_RETENTION:-7d}
+      - --web.listen-address=:9090
+    volumes:
+      - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    ports:
+      - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${PROMETHEUS_HOST_PORT:-9090}:9090
+    depends_on:
+      parameter-server:
+        condition: service_healthy
+    restart: unless-stopped
+
+  grafana:
+    image: ${GRAFANA_IMAGE:-grafana/grafana:11.1.0}
+    profiles: ["monitoring"]
+    environment:
+      GF_SECURITY_ADMIN_USER: ${GRAFANA_ADMIN_USER:-admin}
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/rlps.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${GRAFANA_HOST_PORT:-3000}:3000
+    depends_on: [prometheus]
+    restart: unless-stopped
+
+volumes:
+  checkpoints:
+  prometheus-data:
+  grafana-data:

@@ -1,0 +1,262 @@
+"""The PPO algorithm parts of the worker, on real gymnasium environments (no server)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from rlps.worker.envs import OBS_NORM_COUNT, OBS_NORM_SUM, OBS_NORM_SUMSQ, ObsNorm, is_mujoco, make_env
+from rlps.worker.local import train_local
+from rlps.worker.nets import NET_SIZES, build_policy, parameter_count
+from rlps.worker.ppo import EnvState, PPOConfig, collect_rollout, compute_gae, compute_gradients, minibatch_indices
+
+
+@pytest.fixture(scope="module")
+def lunar():
+    env = make_env("LunarLander-v3", {"continuous": True}, seed=0)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    env = make_env("CartPole-v1", {}, seed=0)
+    yield env
+    env.close()
+
+
+# ------------------------------------------------------------------ networks
+
+
+def test_parameter_counts_match_the_paper_on_lunarlander_continuous(lunar):
+    counts = {s: parameter_count(build_policy(s, lunar.observation_space, lunar.action_space, 0)) for s in NET_SIZES}
+    assert counts == {"small": 9_669, "medium": 44_609, "large": 748_277}
+    # the paper: "approximations of 9,000 ..., 45,000 ... and 750,000"
+    for size, paper in (("small", 9_000), ("medium", 45_000), ("large", 750_000)):
+        assert abs(counts[size] - paper) / paper < 0.08
+    p = build_policy("medium", lunar.observation_space, lunar.action_space, 0)
+    hidden = [m for m in p.actor if isinstance(m, torch.nn.Linear)][:-1]
+    assert len(hidden) == 4 and all(m.out_features == 84 for m in hidden)
+    p = build_policy("large", lunar.observation_space, lunar.action_space, 0)
+    assert len([m for m in p.critic if isinstance(m, torch.nn.Linear)]) == 7  # six hidden + value head
+
+
+def test_discrete_head_is_categorical(cartpole):
+    p = build_policy("small", cartpole.observation_space, cartpole.action_space, 0)
+    obs = torch.randn(16, 4)
+    assert isinstance(p.distribution(obs), torch.distributions.Categorical)
+    out = p.act(obs, torch.Generator().manual_seed(0))
+    assert out.action.dtype == torch.int64 and set(out.action.tolist()) <= {0, 1}
+    logp, ent, v = p.evaluate(obs, out.action)
+    torch.testing.assert_close(logp, out.logprob)
+    torch.testing.assert_close(v, p.value(obs))
+    assert torch.all(ent <= math.log(2) + 1e-6)
+
+
+def test_continuous_head_is_gaussian_with_state_independent_log_std(lunar):
+    p = build_policy("small", lunar.observation_space, lunar.action_space, 0)
+    assert p.actor_logstd.shape == (2,) and torch.all(p.actor_logstd == 0)
+    obs = torch.randn(32, 8)
+    d = p.distribution(obs)
+    assert isinstance(d, torch.distributions.Normal)
+    torch.testing.assert_close(d.scale, torch.ones(32, 2))  # same std for every state
+    out = p.act(obs, torch.Generator().manual_seed(0))
+    assert out.action.shape == (32, 2)
+    logp, _, _ = p.evaluate(obs, out.action)
+    torch.testing.assert_close(logp, out.logprob, rtol=1e-5, atol=1e-5)
+
+
+class _RecordActions(gym.ActionWrapper):
+    """Records what actually reaches the environment."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.seen: list[np.ndarray] = []
+
+    def action(self, action):
+        self.seen.append(np.array(action))
+        return action
+
+
+def test_actions_are_clipped_for_the_env_but_stored_raw():
+    env = _RecordActions(gym.make("LunarLander-v3", continuous=True))
+    env.reset(seed=0)
+    p = build_policy("small", env.observation_space, env.action_space, 0)
+    with torch.no_grad():
+        p.actor_logstd.fill_(1.0)  # std e: many samples fall outside [-1, 1]
+    cfg = PPOConfig(min_steps=200, min_episodes=0)
+    ro = collect_rollout(p, EnvState(env=env, obs=env.reset(seed=0)[0]), cfg, torch.Generator().manual_seed(0))
+    seen = np.stack(env.seen)
+    assert np.abs(ro.actions.numpy()).max() > 1.5  # raw samples kept for the log-prob
+    assert np.abs(seen).max() <= 1.0  # the env only ever got clipped actions
+    np.testing.assert_allclose(seen, np.clip(ro.actions.numpy(), -1, 1))
+    logp, _, _ = p.evaluate(ro.obs, ro.actions)
+    torch.testing.assert_close(logp, ro.logprobs, rtol=1e-4, atol=1e-4)
+    env.close()
+
+
+def test_initialisation_is_deterministic_from_the_seed(lunar):
+    def weights(seed: int, global_seed: int) -> dict[str, torch.Tensor]:
+        torch.manual_seed(global_seed)  # must not matter: init uses its own generator
+        return build_policy("small", lunar.observation_space, lunar.action_space, seed).state_dict()
+
+    a, b, c = weights(7, 1), weights(7, 2), weights(8, 1)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a if k.endswith("weight"))
+    # orthogonal init with the PPO gains, zero biases
+    w = a["actor.0.weight"]  # 64 x 8: orthonormal columns times sqrt(2)
+    torch.testing.assert_close(w.T @ w, 2.0 * torch.eye(8), rtol=1e-4, atol=1e-4)
+    head = a["actor.4.weight"]  # 2 x 64: orthonormal rows times 0.01
+    torch.testing.assert_close(head @ head.T, 1e-4 * torch.eye(2), rtol=1e-3, atol=1e-7)
+    vhead = a["critic.4.weight"]  # 1 x 64: unit norm
+    assert abs(float(vhead.norm()) - 1.0) < 1e-5
+    assert all(torch.all(a[k] == 0) for k in a if k.endswith("bias"))
+
+
+# ------------------------------------------------------------------ GAE and the rollout
+
+
+def test_gae_termination_does_not_bootstrap_truncation_does():
+    # t0 -> t1 terminates; t2 -> t3 is truncated with V(final obs) = 2.0
+    gamma, lam = 0.9, 0.5
+    rewards = np.ones(4)
+    values = np.array([0.5, 0.6, 0.7, 0.8])
+    next_values = np.array([0.6, 5.0, 0.8, 2.0])  # 5.0 after a termination must be ignored
+    terminated = np.array([False, True, False, False])
+    ends = np.array([False, True, False, True])
+    adv, ret = compute_gae(rewards, values, next_values, terminated, ends, gamma, lam)
+    # by hand: d3 = 1 + .9*2 - .8 = 2.0; A2 = (1 + .9*.8 - .7) + .45*2.0 = 1.92
+    #          d1 = 1 - .6 = 0.4 (no bootstrap, no carry); A0 = (1 + .9*.6 - .5) + .45*.4 = 1.22
+    np.testing.assert_allclose(adv, [1.22, 0.4, 1.92, 2.0])
+    np.testing.assert_allclose(ret, [1.72, 1.0, 2.62, 2.8])
+    # the same last step as a termination: no bootstrap
+    adv_t, _ = compute_gae(rewards, values, next_values, terminated, ends | True, gamma, lam)
+    adv_term, _ = compute_gae(rewards, values, next_values, np.array([False, True, False, True]), ends, gamma, lam)
+    np.testing.assert_allclose(adv_term, [1.22, 0.4, 1.02 + 0.45 * 0.2, 0.2])
+    assert adv_t[2] == pytest.approx(1.02)  # an end stops the recursion
+
+
+def test_rollout_bootstraps_truncated_steps_from_v_of_the_final_obs():
+    env = make_env("CartPole-v1", {"max_episode_steps": 15}, seed=3)
+    p = build_policy("small", env.observation_space, env.action_space, 0)
+    with torch.no_grad():  # a value function that is far from zero, so bootstraps are visible
+        p.critic[-1].bias.fill_(10.0)
+    cfg = PPOConfig(min_steps=300, min_episodes=2, gamma=0.99, gae_lambda=0.95)
+    ro = collect_rollout(p, EnvState.start(env), cfg, torch.Generator().manual_seed(0))
+    v = ro.values.double().numpy()
+    adv = ro.advantages.double().numpy()
+    trunc = ro.ends & ~ro.terminated
+    term = ro.terminated
+    assert term.any() and trunc.any()
+    # termination: A_t = r_t - V(s_t) exactly
+    np.testing.assert_allclose(adv[term], 1.0 - v[term], rtol=1e-5, atol=1e-4)
+    # truncation (time limit or the cut): A_t = r_t + gamma * V(final obs) - V(s_t), V(final) ~ 10
+    boot = (adv[trunc] - 1.0 + v[trunc]) / cfg.gamma
+    assert np.all(boot > 9.0)
+    env.close()
+
+
+@pytest.mark.parametrize("min_steps,min_episodes", [(2000, 2), (10, 3)])
+def test_rollout_rule_whichever_happens_last(cartpole, min_steps, min_episodes):
+    p = build_policy("small", cartpole.observation_space, cartpole.action_space, 0)
+    cfg = PPOConfig(min_steps=min_steps, min_episodes=min_episodes)
+    state = EnvState.start(cartpole)
+    ro = collect_rollout(p, state, cfg, torch.Generator().manual_seed(0))
+    assert ro.env_steps >= min_steps and len(ro.episode_returns) >= min_episodes
+    assert len(ro) == ro.env_steps == ro.advantages.shape[0]
+    if min_steps == 2000:  # short random episodes: the step count is reached last
+        assert ro.env_steps == 2000
+        assert len(ro.episode_returns) > 2
+    else:  # episodes (~20 steps) are reached last: stop at the end of the 3rd
+        assert ro.env_steps > 10 and len(ro.episode_returns) == 3 and ro.terminated[-1]
+    # the reward pushed is the mean of the finished episodes (CartPole: +1 per step)
+    assert ro.mean_return == pytest.approx(np.mean(ro.episode_lengths))
+    # the unfinished tail continues in the next rollout
+    tail = state.episode_length
+    ro2 = collect_rollout(p, state, cfg, torch.Generator().manual_seed(1))
+    assert ro2.episode_lengths[0] >= tail
+
+
+def test_minibatches_partition_the_rollout():
+    parts = minibatch_indices(2001, 4, torch.Generator().manual_seed(0))
+    assert len(parts) == 4
+    assert sorted(torch.cat(parts).tolist()) == list(range(2001))
+
+
+# ------------------------------------------------------------------ observation normalisation
+
+
+def test_obs_norm_statistics_are_shared_increments():
+    rng = np.random.default_rng(0)
+    a = rng.normal(3.0, 2.0, (500, 5))
+    b = rng.normal(-1.0, 0.5, (300, 5))
+    na, nb = ObsNorm(5), ObsNorm(5)
+    # before any statistics: identity (then clipped)
+    np.testing.assert_allclose(na(np.array([1.0, -2.0, 0.5, 20.0, -30.0])), [1.0, -2.0, 0.5, 10.0, -10.0])
+    for o in a:
+        na.observe(o)
+    for o in b:
+        nb.observe(o)
+    # the server adds every worker's increments to the stored values
+    server = {k: v.copy() for k, v in na.zeros().items()}
+    for n in (na, nb):
+        inc = n.increments()
+        for k in server:
+            server[k] += inc[k]
+        n.accepted()
+    assert float(server[OBS_NORM_COUNT][0]) == 800
+    # later epochs of the same rollout push zeros
+    assert all(not v.any() for v in na.increments().values())
+    for n in (na, nb):
+        n.load(server)
+    data = np.concatenate([a, b])
+    np.testing.assert_allclose(na.mean, data.mean(0), rtol=1e-10)
+    np.testing.assert_allclose(1.0 / na.inv_std**2, data.var(0) + 1e-8, rtol=1e-8)
+    x = rng.normal(size=5)
+    expect = np.clip((x - data.mean(0)) / np.sqrt(data.var(0) + 1e-8), -10, 10).astype(np.float32)
+    np.testing.assert_allclose(na(x), expect, rtol=1e-6)
+    np.testing.assert_array_equal(na(x), nb(x))  # both workers agree
+    assert np.all(np.abs(na(data.mean(0) + 1e6)) == 10.0)  # clip
+    np.testing.assert_allclose(server[OBS_NORM_SUM], data.sum(0))
+    np.testing.assert_allclose(server[OBS_NORM_SUMSQ], (data**2).sum(0))
+
+
+def test_obs_norm_is_on_for_mujoco_only():
+    assert is_mujoco("HalfCheetah-v5") and is_mujoco("HumanoidStandup-v5")
+    assert not is_mujoco("CartPole-v1") and not is_mujoco("LunarLander-v3")
+
+
+# ------------------------------------------------------------------ loss and gradient
+
+
+def test_gradients_are_clipped_and_cover_every_parameter(lunar):
+    p = build_policy("small", lunar.observation_space, lunar.action_space, 0)
+    cfg = PPOConfig(min_steps=300, min_episodes=0)
+    ro = collect_rollout(p, EnvState(env=lunar, obs=lunar.reset(seed=1)[0]), cfg, torch.Generator().manual_seed(0))
+    loss, grads, info = compute_gradients(p, ro, torch.arange(len(ro)), cfg)
+    assert set(grads) == {n for n, _ in p.named_parameters()}
+    assert math.isfinite(loss) and info["grad_norm"] > cfg.max_grad_norm  # value loss is large at init
+    total = math.sqrt(sum(float(g.pow(2).sum()) for g in grads.values()))
+    assert total == pytest.approx(cfg.max_grad_norm, rel=1e-4)
+    # on the rollout's own weights the ratio is 1: the surrogate is -mean(normalised adv) = 0
+    assert abs(info["pg_loss"]) < 1e-5 and info["approx_kl"] < 1e-6 and info["clipfrac"] == 0.0
+    assert loss == pytest.approx(info["pg_loss"] + cfg.vf_coef * info["v_loss"] - cfg.ent_coef * info["entropy"], rel=1e-5)
+
+
+# ------------------------------------------------------------------ learning
+
+
+@pytest.mark.slow
+def test_local_ppo_learns_cartpole():
+    # The defaults (K = 10 full-batch epochs, Adam lr 3e-3). Measured: seed 0 reaches a
+    # mean of 195 over the last 20 episodes after 11 rollouts / 100 Adam steps (22k env
+    # steps); seeds 0-5 need 70-110 steps. The bound of 300 steps leaves ~3x headroom.
+    torch.set_num_threads(1)
+    r = train_local("CartPole-v1", None, PPOConfig(), "small", seed=0, target=195.0, window=20, max_updates=300)
+    assert r.solved, r
+    assert r.running_return >= 195.0

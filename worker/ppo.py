@@ -1,0 +1,276 @@
+"""PPO, readable top to bottom (in the spirit of CleanRL's ppo_continuous_action.py).
+
+What a worker does with this file, per the paper's "Parameter worker algorithm
+Step": collect a rollout with the weights it pulled (``collect_rollout``), then
+for each of K epochs (and each minibatch) compute the loss and the gradient with
+the CURRENT weights on that rollout (``compute_gradients``) and hand the
+gradient to the parameter server. The PPO ratio always uses the rollout's old
+log-probs, so later epochs are the usual clipped off-policy correction.
+
+Rollout rule (paper: "two episodes or 2000 timesteps, whichever happens last").
+  Step ONE environment until at least ``min_episodes`` episodes have finished AND
+  at least ``min_steps`` steps were taken; stop at the first step where both
+  hold. The episode in progress at that moment is not finished: its tail
+  bootstraps from V(obs) and the episode simply continues in the next rollout
+  (its return is counted when it ends).
+
+Bootstrapping rule (GAE, gamma 0.99, lambda 0.95).
+  delta_t = r_t + gamma * V(s'_t) * (1 - terminated_t) - V(s_t), where s'_t is
+  the observation that followed step t (the final observation when an episode
+  ended). Termination (the MDP ended) never bootstraps. Truncation (the time
+  limit of the env, or the cut at the end of the rollout) bootstraps from V of
+  that final observation. The GAE recursion
+  A_t = delta_t + gamma * lambda * (1 - end_t) * A_{t+1} stops at every episode
+  end (terminated or truncated) and at the rollout's last step.
+
+Loss = clipped surrogate (clip 0.2) + vf_coef * value loss - ent_coef * entropy,
+with per-minibatch advantage normalisation, value loss 0.5 * mean squared error
+(CleanRL's), and a global gradient-norm clip (0.5) applied before the gradient
+leaves the worker.
+
+Reward pushed = mean episodic (undiscounted, unscaled) return of the episodes
+that finished during the rollout.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from rlps.worker.envs import ObsNorm, first_reset
+from rlps.worker.nets import ActorCritic
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters shared by the distributed worker and ``local.py``.
+
+    ``lr`` is the learning rate of the LOCAL optimizer (FedAvg's local steps and
+    the single-process baseline); with gradient aggregation the server's
+    ``--lr`` applies and the worker never steps an optimizer itself.
+    """
+
+    epochs: int = 10             # K: server rounds (gradient pushes) per rollout
+    minibatches: int = 1         # M: rollout split into M minibatches, one push each
+    min_episodes: int = 2        # rollout rule: at least this many finished episodes ...
+    min_steps: int = 2000        # ... and at least this many env steps
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_coef: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    norm_adv: bool = True
+    reward_scale: float = 1.0    # rewards are multiplied by this for GAE and the value loss only
+    lr: float = 3e-3             # local Adam (FedAvg, local.py); pair with the server's --lr 3e-3
+    adam_eps: float = 1e-5
+
+
+# --------------------------------------------------------------------------- rollout
+
+
+@dataclass
+class EnvState:
+    """What survives between two rollouts of one worker: the env, the current
+    observation and the unfinished episode's running return."""
+
+    env: gym.Env
+    obs: np.ndarray
+    episode_return: float = 0.0
+    episode_length: int = 0
+
+    @classmethod
+    def start(cls, env: gym.Env) -> "EnvState":
+        return cls(env=env, obs=first_reset(env))
+
+
+@dataclass
+class Rollout:
+    """One worker's replay: tensors for the loss plus the finished episodes."""
+
+    obs: torch.Tensor          # [T, obs_dim] float32, as the policy saw them (normalised)
+    actions: torch.Tensor      # [T] int64 or [T, act_dim] float32, raw (unclipped) samples
+    logprobs: torch.Tensor     # [T] old log-probs
+    values: torch.Tensor       # [T] V(s_t) under the rollout's weights
+    advantages: torch.Tensor   # [T] GAE
+    returns: torch.Tensor      # [T] advantages + values (value targets)
+    terminated: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [T] MDP ended after step t
+    ends: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))        # [T] segment ended (term/trunc/cut)
+    episode_returns: list[float] = field(default_factory=list)
+    episode_lengths: list[int] = field(default_factory=list)
+    env_steps: int = 0
+    seconds: float = 0.0
+
+    @property
+    def mean_return(self) -> float:
+        """Mean episodic return of the finished episodes (nan when none finished)."""
+        return float(np.mean(self.episode_returns)) if self.episode_returns else math.nan
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+
+def compute_gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    next_values: np.ndarray,
+    terminated: np.ndarray,
+    ends: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """GAE advantages and value targets.
+
+    ``next_values[t]`` is V of the observation that followed step t,
+    ``terminated[t]`` marks an MDP termination (no bootstrap), ``ends[t]`` marks
+    the end of a trajectory segment (termination, truncation or the rollout cut):
+    the recursion does not carry advantages across it.
+    """
+    T = len(rewards)
+    adv = np.zeros(T, dtype=np.float64)
+    last = 0.0
+    for t in reversed(range(T)):
+        nonterminal = 1.0 - float(terminated[t])
+        delta = rewards[t] + gamma * next_values[t] * nonterminal - values[t]
+        last = delta + gamma * lam * (1.0 - float(ends[t])) * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def collect_rollout(
+    policy: ActorCritic,
+    state: EnvState,
+    cfg: PPOConfig,
+    generator: torch.Generator,
+    obs_norm: ObsNorm | None = None,
+) -> Rollout:
+    """Run the rollout rule with the current weights and compute GAE."""
+    t0 = time.perf_counter()
+    env = state.env
+    box = isinstance(env.action_space, gym.spaces.Box)
+    low = env.action_space.low if box else None
+    high = env.action_space.high if box else None
+
+    def prep(o: np.ndarray) -> np.ndarray:
+        return obs_norm(o) if obs_norm is not None else np.asarray(o, np.float32).reshape(-1)
+
+    obs_l, act_l, logp_l, rew_l, term_l, end_l = [], [], [], [], [], []
+    boot_obs: dict[int, np.ndarray] = {}  # step -> final obs to bootstrap from (truncation / cut)
+    episodes: list[float] = []
+    lengths: list[int] = []
+    t = 0
+    while True:
+        x = prep(state.obs)
+        if obs_norm is not None:
+            obs_norm.observe(state.obs)
+        out = policy.act(torch.from_numpy(x), generator)
+        a = out.action.numpy()
+        env_action = np.clip(a, low, high) if box else int(a)
+        next_obs, reward, terminated, truncated, _ = env.step(env_action)
+        obs_l.append(x)
+        act_l.append(a)
+        logp_l.append(float(out.logprob))
+        rew_l.append(float(reward))
+        term_l.append(bool(terminated))
+        state.episode_return += float(reward)
+        state.episode_length += 1
+        t += 1
+        done = bool(terminated or truncated)
+        end_l.append(done)
+        if done:
+            episodes.append(state.episode_return)
+            lengths.append(state.episode_length)
+            if not terminated:
+                boot_obs[t - 1] = prep(next_obs)
+            state.episode_return, state.episode_length = 0.0, 0
+            next_obs, _ = env.reset()
+        state.obs = next_obs
+        if len(episodes) >= cfg.min_episodes and t >= cfg.min_steps:
+            break
+    if not end_l[-1]:  # the rollout cut: bootstrap the unfinished tail
+        end_l[-1] = True
+        boot_obs[t - 1] = prep(state.obs)
+
+    obs = torch.from_numpy(np.stack(obs_l))
+    with torch.no_grad():
+        values = policy.value(obs).double().numpy()
+        next_values = np.zeros(t, dtype=np.float64)
+        next_values[:-1] = values[1:]
+        if boot_obs:
+            steps = sorted(boot_obs)
+            bv = policy.value(torch.from_numpy(np.stack([boot_obs[s] for s in steps]))).double().numpy()
+            next_values[steps] = bv
+    terminated = np.asarray(term_l)
+    ends = np.asarray(end_l)
+    rewards = np.asarray(rew_l, dtype=np.float64) * cfg.reward_scale
+    adv, ret = compute_gae(rewards, values, next_values, terminated, ends, cfg.gamma, cfg.gae_lambda)
+    actions = torch.as_tensor(np.asarray(act_l)) if box else torch.as_tensor(np.asarray(act_l), dtype=torch.int64)
+    return Rollout(
+        obs=obs,
+        actions=actions,
+        logprobs=torch.tensor(logp_l, dtype=torch.float32),
+        values=torch.from_numpy(values).float(),
+        advantages=torch.from_numpy(adv).float(),
+        returns=torch.from_numpy(ret).float(),
+        terminated=terminated,
+        ends=ends,
+        episode_returns=episodes,
+        episode_lengths=lengths,
+        env_steps=t,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+# --------------------------------------------------------------------------- loss and gradient
+
+
+def minibatch_indices(n: int, minibatches: int, generator: torch.Generator) -> list[torch.Tensor]:
+    """A fresh random split of the rollout into ``minibatches`` parts (one per push)."""
+    if minibatches <= 1:
+        return [torch.arange(n)]
+    return list(torch.randperm(n, generator=generator).tensor_split(minibatches))
+
+
+def ppo_loss(policy: ActorCritic, rollout: Rollout, idx: torch.Tensor, cfg: PPOConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """The PPO loss on ``rollout[idx]`` with the policy's current weights."""
+    newlogprob, entropy, newvalue = policy.evaluate(rollout.obs[idx], rollout.actions[idx])
+    logratio = newlogprob - rollout.logprobs[idx]
+    ratio = logratio.exp()
+    adv = rollout.advantages[idx]
+    if cfg.norm_adv and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)).mean()
+    v_loss = 0.5 * (newvalue - rollout.returns[idx]).pow(2).mean()
+    ent = entropy.mean()
+    loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
+    with torch.no_grad():
+        info = {
+            "pg_loss": float(pg_loss),
+            "v_loss": float(v_loss),
+            "entropy": float(ent),
+            "approx_kl": float(((ratio - 1) - logratio).mean()),
+            "clipfrac": float(((ratio - 1.0).abs() > cfg.clip_coef).float().mean()),
+        }
+    return loss, info
+
+
+def compute_gradients(
+    policy: ActorCritic, rollout: Rollout, idx: torch.Tensor, cfg: PPOConfig
+) -> tuple[float, dict[str, torch.Tensor], dict[str, float]]:
+    """(loss value, gradients name -> tensor after global grad-norm clipping, info).
+
+    Leaves the gradients in ``.grad`` as well, so a local optimizer can step on them.
+    """
+    policy.zero_grad(set_to_none=True)
+    loss, info = ppo_loss(policy, rollout, idx, cfg)
+    loss.backward()
+    info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm))
+    grads = {}
+    for name, p in policy.named_parameters():
+        grads[name] = p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p)
+    return float(loss.detach()), grads, info

@@ -1,0 +1,373 @@
+"""The rlps PPO worker: the paper's "Parameter worker algorithm Step" as a loop.
+
+    join -> (propose initial weights if the server holds none) -> pull
+    repeat:
+        collect a rollout with the pulled weights
+        for each of K epochs, for each of M minibatches:
+            loss, gradient = PPO on the rollout with the CURRENT weights
+            push(version pulled, reward = mean episodic return of the rollout,
+                 loss, num_samples, env_steps = new env steps on the first push
+                 of the rollout and 0 after)
+            pull(min_version = version + 1)      # waits at the server's barrier
+            load the new weights
+
+FedAvg (the server's ``update_kind`` is "parameters"): K x M local Adam steps
+(the worker's ``lr``) on the rollout starting from the pulled weights, then ONE
+push of the resulting parameters weighted by ``num_samples``.
+
+The worker is stateless: everything it needs is on the server. Killed and
+restarted under the same ``--name`` it joins again (same id and index, hence
+the same seeds), pulls the latest weights and carries on. A push refused as
+stale (the round moved on without it) is dropped: pull the latest and go on
+with the next epoch of the same rollout (PPO's ratio and clip keep that
+sound). SIGTERM / SIGINT: leave the run (the barrier stops waiting for it) and
+exit 0.
+
+Seeds: the network is initialised from the RUN seed (every worker proposes the
+same initial weights); the environment and the sampling/minibatch generator are
+seeded from ``numpy.random.SeedSequence([run_seed, worker_index])``.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_env, seed_env
+from rlps.worker.nets import ActorCritic, build_policy, parameter_count
+from rlps.worker.ppo import EnvState, PPOConfig, Rollout, collect_rollout, compute_gradients, minibatch_indices
+
+RETURN_BUCKETS = (-1000, -300, -100, -30, 0, 30, 100, 200, 300, 500, 1000, 3000, 1e4, 3e4, 1e5, 3e5)
+SECONDS_BUCKETS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1, 3, 10, 30, 100, 300)
+
+
+@dataclass
+class WorkerConfig:
+    """Everything ``rlps worker`` is started with (see cli.py for the flags)."""
+
+    server: str = "localhost:50051"
+    env_id: str = "CartPole-v1"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    name: str = ""
+    net: str = "small"
+    seed: int | None = None          # None: the server's run seed
+    obs_norm: str = "auto"           # auto (on for MuJoCo) | on | off
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    metrics_port: int = 0
+    token: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    max_rounds: int = 0              # stop after this many accepted pushes (0: never)
+    torch_threads: int = 1
+    timeout: float = 30.0
+    pull_timeout: float = 600.0
+    push_timeout: float = 600.0
+    quiet: bool = False
+
+    def use_obs_norm(self) -> bool:
+        if self.obs_norm == "auto":
+            return is_mujoco(self.env_id)
+        return self.obs_norm == "on"
+
+
+class WorkerMetrics:
+    """Prometheus metrics of one worker, on its own registry (not the global one)."""
+
+    def __init__(self) -> None:
+        from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.env_steps = Counter("rlps_worker_env_steps", "Environment steps taken by this worker", registry=r)
+        self.steps_per_second = Gauge(
+            "rlps_worker_steps_per_second", "Env steps per second during the latest rollout", registry=r
+        )
+        self.episode_return = Histogram(
+            "rlps_worker_episode_return", "Return of each finished episode", buckets=RETURN_BUCKETS, registry=r
+        )
+        self.rollout_seconds = Histogram(
+            "rlps_worker_rollout_seconds", "Time to collect one rollout", buckets=SECONDS_BUCKETS, registry=r
+        )
+        self.push_seconds = Histogram(
+            "rlps_worker_push_seconds", "Duration of one PushGradient call", buckets=SECONDS_BUCKETS, registry=r
+        )
+        self.pull_seconds = Histogram(
+            "rlps_worker_pull_seconds",
+            "Duration of one PullWeights call (includes waiting at the barrier)",
+            buckets=SECONDS_BUCKETS,
+            registry=r,
+        )
+        self.pushes = Counter("rlps_worker_pushes", "Pushes accepted by the server", registry=r)
+        self.stale_pushes = Counter("rlps_worker_stale_pushes", "Pushes refused as stale", registry=r)
+
+    def serve(self, port: int) -> None:
+        from prometheus_client import start_http_server
+
+        start_http_server(port, registry=self.registry)
+
+
+class Stop(BaseException):
+    """Raised from the SIGTERM/SIGINT handler; a BaseException so that no retry
+    loop catching Exception swallows it."""
+
+
+def worker_seeds(run_seed: int, index: int) -> tuple[int, int]:
+    """(env seed, torch generator seed) of worker ``index`` in a run."""
+    env_seed, torch_seed = np.random.SeedSequence([int(run_seed), int(index)]).generate_state(2)
+    return int(env_seed), int(torch_seed)
+
+
+class Worker:
+    def __init__(self, cfg: WorkerConfig, log: Callable[[str], None] | None = None) -> None:
+        self.cfg = cfg
+        self.log = log or (lambda s: None if cfg.quiet else print(s, flush=True))
+        self.metrics = WorkerMetrics()
+        self.rounds = 0
+        self.last_reward = 0.0       # reported when a rollout finished no episode
+        self.pending_steps = 0       # env steps not yet reported in an accepted push
+        self.env_steps = 0           # env steps taken by this process
+        self.returns: list[float] = []  # every finished episode's return, in order
+
+    # ----------------------------------------------------------------- tensors
+
+    def layout(self, policy: ActorCritic, norm: ObsNorm | None) -> dict[str, Any]:
+        """The run's tensors: parameters (float32) then statistics (float64)."""
+        tensors: dict[str, Any] = {n: p.detach() for n, p in policy.named_parameters()}
+        if norm is not None:
+            tensors.update(norm.zeros())
+        return tensors
+
+    def load(self, policy: ActorCritic, norm: ObsNorm | None, tensors: dict[str, np.ndarray]) -> None:
+        with torch.no_grad():
+            for n, p in policy.named_parameters():
+                p.copy_(torch.from_numpy(np.asarray(tensors[n])).reshape(p.shape))
+        if norm is not None:
+            norm.load(tensors)
+
+    def with_statistics(self, update: dict[str, Any], norm: ObsNorm | None) -> dict[str, Any]:
+        if norm is not None:
+            update = {**update, **norm.increments()}
+        return update
+
+    # ----------------------------------------------------------------- main loop
+
+    def run(self) -> int:
+        from rlps import ParameterServerClient
+        from rlps.client import RlpsClientError
+
+        cfg = self.cfg
+        torch.set_num_threads(max(1, cfg.torch_threads))
+        stop = {"flag": False}
+
+        def handler(signum: int, frame: Any) -> None:
+            if not stop["flag"]:
+                stop["flag"] = True
+                raise Stop()
+
+        if cfg.metrics_port:
+            self.metrics.serve(cfg.metrics_port)
+
+        env = make_env(cfg.env_id, cfg.env_kwargs, None)
+        norm = ObsNorm(int(np.prod(env.observation_space.shape))) if cfg.use_obs_norm() else None
+        shape_policy = build_policy(cfg.net, env.observation_space, env.action_space, 0)
+        client = ParameterServerClient(
+            cfg.server,
+            name=cfg.name,
+            token=cfg.token,
+            root_certificates=_read(cfg.tls_ca),
+            private_key=_read(cfg.tls_key),
+            certificate_chain=_read(cfg.tls_cert),
+            timeout=cfg.timeout,
+            push_timeout=cfg.push_timeout,
+            pull_timeout=cfg.pull_timeout,
+        )
+        old = {}
+        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+            old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            info = client.join(
+                tensors=self.layout(shape_policy, norm), statistics=set(OBS_NORM_NAMES) if norm else set()
+            )
+            run_seed = cfg.seed if cfg.seed is not None else int(info.settings.seed)
+            env_seed, torch_seed = worker_seeds(run_seed, info.worker_index)
+            policy = build_policy(cfg.net, env.observation_space, env.action_space, run_seed)
+            print(
+                f"rlps worker {cfg.name or info.worker_id} (index {info.worker_index}): {cfg.env_id}, "
+                f"net {cfg.net} with {parameter_count(policy)} parameters, run seed {run_seed}, "
+                f"update {info.settings.update_kind}, obs-norm {'on' if norm else 'off'}",
+                flush=True,
+            )
+            if info.needs_initial_weights:
+                client.propose_initial(self.layout(policy, norm))
+            seed_env(env, env_seed)
+            gen = torch.Generator().manual_seed(torch_seed)
+            fedavg = str(info.settings.update_kind).lower().endswith("parameters")
+            self.loop(client, env, policy, norm, gen, fedavg)
+        except Stop:
+            self.log("signal received: leaving the run")
+        except RlpsClientError as e:
+            print(f"rlps worker: {e}", file=sys.stderr, flush=True)
+            return 1
+        finally:
+            try:
+                client.retries = min(client.retries, 1)  # a gone server must not delay the exit
+                client.leave()
+            except BaseException:
+                pass
+            try:
+                client.close()
+            except BaseException:
+                pass
+            env.close()
+            for s, h in old.items():
+                signal.signal(s, h)
+        return 0
+
+    def loop(self, client: Any, env: Any, policy: ActorCritic, norm: ObsNorm | None, gen: torch.Generator, fedavg: bool) -> None:
+        cfg, ppo, m = self.cfg, self.cfg.ppo, self.metrics
+        w = self.pull(client, 0)
+        self.load(policy, norm, w.tensors)
+        state = EnvState.start(env)
+        while True:
+            ro = collect_rollout(policy, state, ppo, gen, norm)
+            self.pending_steps += ro.env_steps
+            self.env_steps += ro.env_steps
+            self.returns.extend(ro.episode_returns)
+            m.env_steps.inc(ro.env_steps)
+            m.rollout_seconds.observe(ro.seconds)
+            m.steps_per_second.set(ro.env_steps / max(ro.seconds, 1e-9))
+            for r in ro.episode_returns:
+                m.episode_return.observe(r)
+            reward = ro.mean_return
+            if math.isnan(reward):
+                reward = self.last_reward
+            self.last_reward = reward
+            self.log(
+                f"version {w.version}: rollout {ro.env_steps} steps, {len(ro.episode_returns)} episodes, "
+                f"return {reward:.2f}, {ro.env_steps / max(ro.seconds, 1e-9):.0f} steps/s"
+            )
+            if fedavg:
+                w = self.fedavg_round(client, policy, norm, ro, gen, w, reward)
+            else:
+                w = self.gradient_rounds(client, policy, norm, ro, gen, w, reward)
+            if w is None:
+                return
+
+    def gradient_rounds(self, client, policy, norm, ro: Rollout, gen, w, reward):
+        """K epochs x M minibatches: one gradient push (one server round) each."""
+        from rlps.client import StalePushError
+
+        ppo = self.cfg.ppo
+        for _ in range(ppo.epochs):
+            for idx in minibatch_indices(len(ro), ppo.minibatches, gen):
+                loss, grads, _ = compute_gradients(policy, ro, idx, ppo)
+                try:
+                    res = self.push(client, w.version, self.with_statistics(grads, norm), reward, loss, len(idx), "gradient")
+                except StalePushError:
+                    self.metrics.stale_pushes.inc()
+                    w = self.pull(client, w.version + 1)
+                    self.load(policy, norm, w.tensors)
+                    continue
+                self.accepted(norm, res)
+                if self.done():
+                    return None
+                w = self.pull(client, max(int(res.next_version), w.version + 1))
+                self.load(policy, norm, w.tensors)
+        return w
+
+    def fedavg_round(self, client, policy, norm, ro: Rollout, gen, w, reward):
+        """FedAvg: local Adam steps on the rollout, then one push of the parameters."""
+        from rlps.client import StalePushError
+
+        ppo = self.cfg.ppo
+        opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
+        losses = []
+        for _ in range(ppo.epochs):
+            for idx in minibatch_indices(len(ro), ppo.minibatches, gen):
+                loss, _, _ = compute_gradients(policy, ro, idx, ppo)
+                opt.step()
+                losses.append(loss)
+        params = {n: p.detach().clone() for n, p in policy.named_parameters()}
+        try:
+            res = self.push(
+                client, w.version, self.with_statistics(params, norm), reward, float(np.mean(losses)), len(ro), "parameters"
+            )
+        except StalePushError:
+            self.metrics.stale_pushes.inc()
+            w = self.pull(client, w.version + 1)
+            self.load(policy, norm, w.tensors)
+            return w
+        self.accepted(norm, res)
+        if self.done():
+            return None
+        w = self.pull(client, max(int(res.next_version), w.version + 1))
+        self.load(policy, norm, w.tensors)
+        return w
+
+    # ----------------------------------------------------------------- calls
+
+    def push(self, client, version: int, tensors, reward: float, loss: float, num_samples: int, kind: str):
+        t0 = time.perf_counter()
+        try:
+            return client.push(
+                version,
+                tensors,
+                reward=float(reward),
+                loss=float(loss),
+                num_samples=int(num_samples),
+                kind=kind,
+                env_steps=int(self.pending_steps),
+            )
+        finally:
+            self.metrics.push_seconds.observe(time.perf_counter() - t0)
+
+    def pull(self, client, min_version: int):
+        """Wait for version >= min_version. A deadline at the barrier is not an error
+        of this worker (the run waits for someone else): pull again."""
+        import grpc
+
+        from rlps.client import RlpsClientError
+
+        t0 = time.perf_counter()
+        try:
+            while True:
+                try:
+                    return client.pull(min_version=int(min_version))
+                except RlpsClientError as e:
+                    if e.code != grpc.StatusCode.DEADLINE_EXCEEDED:
+                        raise
+                    self.log(f"still waiting for version {min_version} (barrier)")
+        finally:
+            self.metrics.pull_seconds.observe(time.perf_counter() - t0)
+
+    def accepted(self, norm: ObsNorm | None, res: Any) -> None:
+        """A push was counted: its env steps and statistic increments are on the server.
+
+        A duplicate (this worker had pushed for that version before a restart) was
+        acknowledged without being counted: keep them for the next push."""
+        if not getattr(res, "duplicate", False):
+            self.pending_steps = 0
+            if norm is not None:
+                norm.accepted()
+        self.rounds += 1
+        self.metrics.pushes.inc()
+
+    def done(self) -> bool:
+        return bool(self.cfg.max_rounds) and self.rounds >= self.cfg.max_rounds
+
+
+def _read(path: str | None) -> bytes | None:
+    if not path:
+        return None
+    with open(path, "rb") as f:
+        return f.read()
+
