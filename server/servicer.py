@@ -121,7 +121,16 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
 
         async def data() -> AsyncIterator[memoryview]:
-            async for msg in stream:
+            # A push that stalls mid-stream would hold the barrier's staging buffer:
+            # each chunk gets the header timeout too.
+            limit = self.core.settings.header_timeout
+            while True:
+                try:
+                    msg = await asyncio.wait_for(stream.__anext__(), limit)
+                except StopAsyncIteration:
+                    return
+                except asyncio.TimeoutError:
+                    raise errors.HeaderTimeout(f"push stalled: no data for {limit:g} s") from None
                 chunk = chunk_data(msg)
                 if chunk is None:
                     raise errors.InvalidUpdate("a second PushHeader inside one push", "invalid")

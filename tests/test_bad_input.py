@@ -174,6 +174,19 @@ def test_header_that_never_comes(setup):
             lambda: stub.PushGradient(silent(), timeout=10))
 
 
+def test_push_that_stalls_mid_stream(setup):
+    s, init, cs, stub = setup
+    data = payload(init)
+
+    def stall():
+        yield pb.PushChunk(header=header(init, total=len(data)))
+        yield pb.PushChunk(data=data[:8])
+        time.sleep(3)  # longer than the server's 1 s limit
+
+    refused(setup, C.DEADLINE_EXCEEDED, "push stalled: no data for 1 s", "header_timeout",
+            lambda: stub.PushGradient(stall(), timeout=10))
+
+
 def test_chunk_over_the_protocol_limit(setup):
     s, init, cs, stub = setup
     big = b"\0" * (CHUNK_LIMIT + 1)
