@@ -59,12 +59,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--name", default=env_default("run_name", None),
                    help="run name (default <env>-<aggregator>-seed<seed>-<time>)")
     g.add_argument("--run-dir", default=env_default("run_dir", None), help="run folder (default runs/<name>)")
-    g.add_argument("--target-reward", type=float, default=env_default("target_reward", None),
+    g.add_argument("--target-reward", type=_target, default=env_default("target_reward", None),
                    help="stop when the mean reward over --target-window rounds reaches this "
-                        "(default: the environment's reward_threshold)")
+                        "(default: the environment's reward_threshold; 'none' never stops early)")
     g.add_argument("--target-window", type=int, default=env_default("target_window", 10),
                    help="rounds averaged for the stop rule")
-    g.add_argument("--max-rounds", type=int, default=env_default("max_rounds", 2000), help="round budget (0: none)")
+    g.add_argument("--max-rounds", type=int, default=env_default("max_rounds", 2000),
+                   help="round budget (0: none); with an env-step budget, set it to 0 so it does not cut first")
     g.add_argument("--max-env-steps", type=int, default=env_default("max_env_steps", 0),
                    help="environment-step budget over all workers (0: none)")
     g.add_argument("--max-seconds", type=float, default=env_default("max_seconds", 0.0),
@@ -78,6 +79,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="server checkpoint every N rounds")
     add_barrier_arguments(p)
     _worker_cli().add_arguments(p.add_argument_group("worker"), exclude=_WORKER_EXCLUDE)
+
+
+_NO_TARGET = "none"
+
+
+def _target(value: str) -> float | str:
+    """A reward, or 'none' (also 'off', 'inf') for no early stop."""
+    if str(value).strip().lower() in ("none", "off", "inf", "+inf", "infinity"):
+        return _NO_TARGET
+    return float(value)
 
 
 def _load_config(path: str) -> dict[str, Any]:
@@ -147,8 +158,12 @@ class Run:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.name = args.name or f"{args.env}-{args.aggregator}-seed{args.seed}-{stamp}"
         self.dir = Path(args.run_dir or Path("runs") / self.name)
-        self.target = args.target_reward if args.target_reward is not None else default_target(
-            args.env, args.env_kwargs)
+        if args.target_reward == _NO_TARGET:
+            self.target = None
+        elif args.target_reward is not None:
+            self.target = args.target_reward
+        else:
+            self.target = default_target(args.env, args.env_kwargs)
         self.recent: collections.deque[float] = collections.deque(maxlen=max(1, args.target_window))
         self.stop = threading.Event()
         self.reason = ""
@@ -197,17 +212,22 @@ class Run:
         (self.dir / "rounds.jsonl").unlink(missing_ok=True)
         shutil.rmtree(self.dir / "checkpoints", ignore_errors=True)
         settings = {k: v for k, v in vars(a).items() if k != "config"}
-        settings.update(name=self.name, target_reward=self.target)
+        settings.update(name=self.name, target_reward=self.target)  # None: no early stop
         (self.dir / "settings.json").write_text(json.dumps(settings, indent=2, sort_keys=True))
         cfg = ServerConfig(settings_from(a), host="127.0.0.1", port=a.port, metrics_port=a.metrics_port,
                            checkpoint_dir=str(self.dir / "checkpoints"), checkpoint_interval=a.checkpoint_interval,
                            round_log=str(self.dir / "rounds.jsonl"))
         server = ServerHandle(cfg).start()
         server.call(lambda: server.core.listeners.append(self.on_round))
+        # SIGTERM (a scheduler, `rlps experiment`) stops the run like Ctrl-C: workers leave, results are written.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, lambda *_: self._finish("terminated (SIGTERM)")) if main else None
         try:
             self._start_workers(server.address)
             self._wait()
         finally:
+            if main:
+                signal.signal(signal.SIGTERM, previous)
             self._stop_workers()
             server.stop()
         return self._write_results(server)
@@ -274,7 +294,10 @@ class Run:
             print(f"reward curve not written: {e}", file=sys.stderr)
         r = self.last
         solved = self.reason.startswith("target")
-        done = {"name": self.name, "reason": self.reason, "solved": solved, "seconds": time.monotonic() - self.t0,
+        # complete: the run ended by its own rule (target or a budget), not by a signal or dead workers.
+        complete = solved or "budget" in self.reason
+        done = {"name": self.name, "reason": self.reason, "complete": complete, "solved": solved,
+                "seconds": time.monotonic() - self.t0,
                 "rounds": r.version if r else 0, "env_steps": r.env_steps if r else 0,
                 "final_reward_mean": r.reward_mean if r else None,
                 "running_reward": sum(self.recent) / len(self.recent) if self.recent else None,
@@ -282,7 +305,7 @@ class Run:
         (self.dir / "done.json").write_text(json.dumps(done, indent=2))
         print(f"{self.name}: {self.reason}; {done['rounds']} rounds, {done['env_steps']:,} env steps, "
               f"{done['seconds']:.1f} s -> {self.dir}")
-        return 0 if r is not None else 1
+        return 0 if complete else 1
 
 
 def plot_rewards(rounds_path: Path, out: Path, target: float | None, title: str) -> None:
