@@ -3,29 +3,46 @@
 For each environment, in one process and interleaved (raw, worker, raw, worker,
 ...) so that machine noise hits both alike:
 
-* raw:    env.step + one actor forward (torch, no grad) + sampling per step,
-          reset on episode end, nothing stored;
+* env+torch: env.step + one actor forward in torch (no grad) + sampling per
+          step, reset on episode end, nothing stored (the obvious way to act);
+* env+numpy: the same with the worker's own per-step sampler (NumpyActor:
+          NumPy forward on views of the torch weights), nothing stored;
 * worker: ``ppo.collect_rollout`` (what the worker runs between pulls: the same
           per-step forward plus storage, episode bookkeeping, one batched critic
           pass and GAE at the end).
 
-Prints the median steps/s of each, and worker/raw. Also the env alone with
-random actions, for context.
+Prints the median steps/s of each and the ratios: worker/env+numpy is the cost
+of the rollout's bookkeeping, worker/env+torch what the NumPy sampler buys.
+Also the env alone with random actions, for context.
 
     .venv/bin/python bench/bench_worker.py [--steps 20000] [--repeats 3] [--net small]
+
+With ``--learn``: wall-clock to the CartPole thresholds (mean return of the
+last 5 rollouts >= 195 and >= 450) of the single-process PPO (``local.py``)
+against the distributed loop (an in-process rlps server, ``--workers`` worker
+processes), same hyperparameters and the same Adam learning rate (``--lr``).
+Distributed times count from the moment the worker processes are spawned
+(their ~2 s start-up included).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from rlps.worker.envs import make_env
+from rlps.worker.local import train_local
 from rlps.worker.nets import build_policy
 from rlps.worker.ppo import EnvState, PPOConfig, collect_rollout
 
@@ -59,11 +76,99 @@ def raw_env_policy(env: gym.Env, policy, steps: int, gen: torch.Generator) -> fl
     return steps / (time.perf_counter() - t0)
 
 
-def worker_rollout(env: gym.Env, policy, steps: int, gen: torch.Generator) -> float:
+def raw_env_numpy_policy(env: gym.Env, policy, steps: int, rng: np.random.Generator) -> float:
+    """The worker's own per-step sampler (NumpyActor), nothing stored."""
+    box = isinstance(env.action_space, gym.spaces.Box)
+    actor = policy.sampler()
+    obs, _ = env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        a, _ = actor(np.asarray(obs, np.float32), rng)
+        obs, _, term, trunc, _ = env.step(np.clip(a, -1.0, 1.0) if box else a)
+        if term or trunc:
+            obs, _ = env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def worker_rollout(env: gym.Env, policy, steps: int, rng: np.random.Generator) -> float:
     cfg = PPOConfig(min_steps=steps, min_episodes=0)
     state = EnvState(env=env, obs=env.reset(seed=0)[0])
-    ro = collect_rollout(policy, state, cfg, gen)
+    ro = collect_rollout(policy, state, cfg, rng)
     return ro.env_steps / ro.seconds
+
+
+THRESHOLDS = (195.0, 450.0)
+WINDOW = 5  # rollouts
+
+
+def _first_hits(rows: list[tuple[float, int, float]]) -> dict[float, tuple[float, int] | None]:
+    """rows of (seconds, env_steps, rollout mean return) -> threshold -> (seconds, env_steps) of the first hit."""
+    out: dict[float, tuple[float, int] | None] = {t: None for t in THRESHOLDS}
+    for i in range(WINDOW - 1, len(rows)):
+        m = statistics.mean(r for _, _, r in rows[i - WINDOW + 1:i + 1])
+        for t in THRESHOLDS:
+            if out[t] is None and m >= t:
+                out[t] = (rows[i][0], rows[i][1])
+    return out
+
+
+def learn_local(seed: int, lr: float, budget: float) -> dict:
+    cfg = PPOConfig(lr=lr)
+    r = train_local("CartPole-v1", None, cfg, "small", seed, target=None, max_seconds=budget, max_env_steps=400_000)
+    rows, hits = [(t, st, ret) for st, ret, t in r.history], None
+    hits = _first_hits(rows)
+    return hits
+
+
+def learn_distributed(workers: int, seed: int, lr: float, budget: float) -> dict:
+    from rlps.server.app import ServerConfig, ServerHandle
+    from rlps.server.core import Settings
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "rounds.jsonl"
+        cfg = ServerConfig(Settings(barrier_size=workers, aggregator="l-weighted", lr=lr, seed=seed),
+                           host="127.0.0.1", port=0, metrics_port=0, round_log=str(log))
+        with ServerHandle(cfg) as server:
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}
+            t0 = time.perf_counter()
+            procs = [subprocess.Popen([sys.executable, "-m", "rlps.worker", "--server", server.address,
+                                       "--name", f"w{i}", "--quiet"], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                     for i in range(workers)]
+            hits: dict = {t: None for t in THRESHOLDS}
+            try:
+                while time.perf_counter() - t0 < budget and hits[THRESHOLDS[-1]] is None:
+                    time.sleep(0.25)
+                    if not log.exists():
+                        continue
+                    now = time.perf_counter() - t0
+                    recs = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+                    rows = [(0.0, r["env_steps"], r["reward_mean"]) for r in recs if r["round_env_steps"] > 0]
+                    for t, h in _first_hits(rows).items():
+                        if hits[t] is None and h is not None:
+                            hits[t] = (now, h[1])  # polled every 0.25 s
+            finally:
+                for p in procs:
+                    p.terminate()
+                for p in procs:
+                    p.wait(30)
+    return hits
+
+
+def _fmt(h) -> str:
+    return "not reached" if h is None else f"{h[0]:6.1f} s ({h[1] / 1000:.0f}k steps)"
+
+
+def learn(args: argparse.Namespace) -> None:
+    print(f"\nCartPole-v1 time to threshold (mean of the last {WINDOW} rollouts), K=10 full-batch epochs, "
+          f"Adam lr {args.lr}, budget {args.budget:.0f} s")
+    for seed in args.seeds:
+        rows = [("local (1 process)", learn_local(seed, args.lr, args.budget))]
+        for n in args.workers:
+            rows.append((f"rlps, {n} workers", learn_distributed(n, seed, args.lr, args.budget)))
+        for name, hits in rows:
+            print(f"seed {seed}  {name:<18} " + "   ".join(f">= {t:.0f}: {_fmt(hits[t])}" for t in THRESHOLDS),
+                  flush=True)
 
 
 def main() -> None:
@@ -71,24 +176,33 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--net", default="small")
+    ap.add_argument("--learn", action="store_true", help="also time local vs distributed PPO to the CartPole thresholds")
+    ap.add_argument("--workers", type=int, nargs="+", default=[2, 4])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1])
+    ap.add_argument("--lr", type=float, default=PPOConfig().lr)
+    ap.add_argument("--budget", type=float, default=90.0, help="seconds per run")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, gymnasium {gym.__version__}, 1 torch thread, net {args.net}, "
           f"{args.steps} steps x {args.repeats} repeats (median)")
-    print(f"{'env':<16} {'env only':>10} {'raw env+fwd':>12} {'worker':>10} {'worker/raw':>11}")
+    print(f"{'env':<16} {'env only':>9} {'env+torch':>10} {'env+numpy':>10} {'worker':>8} "
+          f"{'worker/env+numpy':>17} {'worker/env+torch':>17}")
     for env_id, kw in ENVS:
         env = make_env(env_id, kw, seed=0)
         policy = build_policy(args.net, env.observation_space, env.action_space, 0)
         gen = torch.Generator().manual_seed(0)
         raw_env_policy(env, policy, 500, gen)  # warm-up
-        only, raw, work = [], [], []
+        only, raw, rawnp, work = [], [], [], []
         for _ in range(args.repeats):
             only.append(raw_env_only(env, args.steps))
             raw.append(raw_env_policy(env, policy, args.steps, gen))
-            work.append(worker_rollout(env, policy, args.steps, gen))
-        o, r, w = (statistics.median(x) for x in (only, raw, work))
-        print(f"{env_id:<16} {o:>10.0f} {r:>12.0f} {w:>10.0f} {w / r:>11.2f}")
+            rawnp.append(raw_env_numpy_policy(env, policy, args.steps, np.random.default_rng(0)))
+            work.append(worker_rollout(env, policy, args.steps, np.random.default_rng(0)))
+        o, r, n, w = (statistics.median(x) for x in (only, raw, rawnp, work))
+        print(f"{env_id:<16} {o:>9.0f} {r:>10.0f} {n:>10.0f} {w:>8.0f} {w / n:>17.2f} {w / r:>17.2f}")
         env.close()
+    if args.learn:
+        learn(args)
 
 
 if __name__ == "__main__":

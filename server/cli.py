@@ -49,7 +49,8 @@ def add_barrier_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--h", type=float, default=env_default("h", None),
                    help="the paper's h in w_i = ... + 1/h (default: --workers)")
     g.add_argument("--optimizer", choices=OPTIMIZERS, default=env_default("optimizer", "adam"))
-    g.add_argument("--lr", type=float, default=env_default("lr", 1e-3), help="server optimizer learning rate")
+    g.add_argument("--lr", type=float, default=env_default("lr", 5e-3),
+                   help="server optimizer learning rate (5e-3: tuned for CartPole with K=10 full-batch epochs)")
     g.add_argument("--seed", type=int, default=env_default("seed", 0), help="run seed, handed to every worker")
     g.add_argument("--header-timeout", type=float, default=env_default("header_timeout", 30.0),
                    help="seconds a push stream may take to send its header")

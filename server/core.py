@@ -58,7 +58,7 @@ class Settings:
     aggregator: str = "l-weighted"
     h: float | None = None
     optimizer: str = "adam"
-    lr: float = 3e-4
+    lr: float = 5e-3
     seed: int = 0
     header_timeout: float = 30.0
     mode: str = "sync"

@@ -46,7 +46,7 @@ def wire_bytes(t: torch.Tensor) -> memoryview:
 class Model:
     """Tensors in layout order, an optimizer over the PARAMETER ones, a version."""
 
-    def __init__(self, optimizer: str = "adam", lr: float = 3e-4):
+    def __init__(self, optimizer: str = "adam", lr: float = 5e-3):
         if optimizer not in OPTIMIZERS:
             raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
         self.optimizer_name = optimizer

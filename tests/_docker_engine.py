@@ -333,6 +333,9 @@ def wheel_folder() -> Path:
         if folder.exists():
             shutil.rmtree(folder)
         tmp.rename(folder)
+        for old in CACHE.glob("wheels-*"):  # folders of earlier dependency lists
+            if old != folder:
+                shutil.rmtree(old, ignore_errors=True)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -355,30 +358,41 @@ def _context_tar(wheels: Path, out: Path) -> None:
             tf.add(whl, arcname=f"wheels/{whl.name}")
 
 
+def _build(client, ctx: Path, tag: str, base: str, target: str | None = None) -> None:
+    log(f"docker build{' --target ' + target if target else ''} -> {tag}")
+    with open(ctx, "rb") as f:
+        lines = []
+        for chunk in client.api.build(fileobj=f, custom_context=True, dockerfile="deploy/Dockerfile",
+                                      tag=tag, target=target, rm=True, forcerm=True, decode=True,
+                                      network_mode="none", pull=False,
+                                      buildargs={"BASE_IMAGE": base, "WHEELS": "wheels"}):
+            if "stream" in chunk:
+                line = chunk["stream"].rstrip()
+                if line:
+                    lines.append(line)
+                    if line.startswith("Step ") or "Successfully" in line:
+                        log("build: " + line[:160])
+            if "error" in chunk:
+                raise RuntimeError("docker build failed: " + chunk["error"] + "\n" + "\n".join(lines[-40:]))
+
+
 def build_project_image(client, tag: str = PROJECT_IMAGE, base: str = BASE_IMAGE) -> str:
     """Builds deploy/Dockerfile offline: base from debootstrap, pip from wheels/.
 
-    The build runs with network_mode=none, so it cannot reach any index.
+    The build runs with network_mode=none, so it cannot reach any index. The
+    dependency stage is tagged too (TAG-deps), so that pruning the dangling
+    images of earlier builds keeps the layer cache of this one.
     """
     wheels = wheel_folder()
     with tempfile.TemporaryDirectory(prefix="rlps-ctx.") as tmp:
         ctx = Path(tmp) / "context.tar"
         _context_tar(wheels, ctx)
-        log(f"build context {ctx.stat().st_size / 1e6:.0f} MB; docker build -> {tag}")
-        with open(ctx, "rb") as f:
-            lines = []
-            for chunk in client.api.build(fileobj=f, custom_context=True, dockerfile="deploy/Dockerfile",
-                                          tag=tag, rm=True, forcerm=True, decode=True,
-                                          network_mode="none", pull=False,
-                                          buildargs={"BASE_IMAGE": base, "WHEELS": "wheels"}):
-                if "stream" in chunk:
-                    line = chunk["stream"].rstrip()
-                    if line:
-                        lines.append(line)
-                        if line.startswith("Step ") or "Successfully" in line:
-                            log("build: " + line)
-                if "error" in chunk:
-                    raise RuntimeError("docker build failed: " + chunk["error"] + "\n" + "\n".join(lines[-40:]))
+        log(f"build context {ctx.stat().st_size / 1e6:.0f} MB")
+        _build(client, ctx, f"{tag}-deps", base, target="deps")
+        _build(client, ctx, tag, base)
+    freed = client.images.prune(filters={"dangling": True}).get("SpaceReclaimed", 0)
+    if freed:
+        log(f"pruned dangling images of earlier builds: {freed / 1e9:.1f} GB")
     return tag
 
 

@@ -260,6 +260,16 @@ def test_03_prometheus_sees_server_and_every_worker(stack):
             stack.prom("query", query="rlps_rounds_total")["data"]["result"][0]["value"][1]) >= 3, timeout=30)
         steps = stack.prom("query", query="rlps_worker_env_steps_total")["data"]["result"]
         assert len(steps) == WORKERS, steps
+    # the image's HEALTHCHECK (deploy/healthcheck.py) also judges workers: by their /metrics
+    with stack.timer.part("health: every worker container healthy"):
+        def healthy():
+            states = []
+            for c in stack.containers("worker"):
+                c.reload()
+                states.append(c.attrs["State"].get("Health", {}).get("Status"))
+            return states if states == ["healthy"] * WORKERS else None
+
+        stack.wait("worker containers to report healthy", healthy, timeout=90, every=1)
 
 
 def round_log(stack) -> list[dict]:

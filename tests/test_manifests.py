@@ -140,9 +140,20 @@ def compose_interpolate(text: str, env: dict[str, str]) -> str:
     return re.sub(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:-|-)([^}]*))?\}", sub, text)
 
 
+def _interpolate_tree(node, env: dict[str, str]):
+    if isinstance(node, str):
+        return compose_interpolate(node, env)
+    if isinstance(node, list):
+        return [_interpolate_tree(x, env) for x in node]
+    if isinstance(node, dict):
+        return {k: _interpolate_tree(v, env) for k, v in node.items()}
+    return node
+
+
 def compose_services(env: dict[str, str] | None = None) -> dict:
-    """docker-compose.yml as docker-compose reads it with only `env` set (defaults otherwise)."""
-    doc = yaml.safe_load(compose_interpolate(COMPOSE.read_text(), env or {}))
+    """docker-compose.yml as docker-compose reads it with only `env` set (defaults otherwise):
+    parsed first, then ${...} substituted in the string values."""
+    doc = _interpolate_tree(yaml.safe_load(COMPOSE.read_text()), env or {})
     return doc["services"]
 
 
@@ -485,12 +496,13 @@ def entry(cmd: list[str]) -> list[str]:
     return [str(RLPS), *argv[1:]]
 
 
-def wait_rounds(addr: str, cluster: Cluster, rounds: int, workers: int, timeout: float) -> object:
+def wait_rounds(addr: str, cluster: Cluster, rounds: int, workers: int, timeout: float,
+                token: str | None = None) -> object:
     from rlps import ParameterServerClient
 
     deadline = time.monotonic() + timeout
     st = None
-    with ParameterServerClient(addr, timeout=5, retries=1) as c:
+    with ParameterServerClient(addr, timeout=5, retries=1, token=token) as c:
         while time.monotonic() < deadline:
             for name, p, _ in cluster.procs:
                 assert p.poll() is None, f"{name} exited with {p.returncode}\n{cluster.logs()}"
@@ -521,7 +533,8 @@ def run_and_check(tmp_path: Path, server_cmd, server_env, worker_cmd, worker_env
             assert host in ("rlps-server", "parameter-server")
             cluster.start(f"worker{i}", entry(worker_cmd), env)
         t0 = time.monotonic()
-        st = wait_rounds(f"127.0.0.1:{grpc_port}", cluster, rounds=2, workers=len(worker_envs), timeout=240)
+        st = wait_rounds(f"127.0.0.1:{grpc_port}", cluster, rounds=2, workers=len(worker_envs), timeout=240,
+                         token=server_env.get("RLPS_TOKEN") or None)
         print(f"2 rounds with {len(worker_envs)} workers in {time.monotonic() - t0:.1f} s; status round {st.round}")
         assert st.settings.barrier_size == int(server_env["RLPS_WORKERS"])
         assert st.settings.aggregator == server_env["RLPS_AGGREGATOR"]

@@ -45,29 +45,42 @@ def test_parameter_counts_match_the_paper_on_lunarlander_continuous(lunar):
     assert len([m for m in p.critic if isinstance(m, torch.nn.Linear)]) == 7  # six hidden + value head
 
 
+def _sample(p, obs: torch.Tensor, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Actions and log-probs of the rollout's per-step sampler, for a batch of observations."""
+    actor, rng = p.sampler(), np.random.default_rng(seed)
+    out = [actor(o, rng) for o in obs.numpy()]
+    return torch.as_tensor(np.array([a for a, _ in out])), torch.tensor([lp for _, lp in out], dtype=torch.float32)
+
+
 def test_discrete_head_is_categorical(cartpole):
     p = build_policy("small", cartpole.observation_space, cartpole.action_space, 0)
-    obs = torch.randn(16, 4)
+    obs = torch.randn(400, 4)
     assert isinstance(p.distribution(obs), torch.distributions.Categorical)
-    out = p.act(obs, torch.Generator().manual_seed(0))
-    assert out.action.dtype == torch.int64 and set(out.action.tolist()) <= {0, 1}
-    logp, ent, v = p.evaluate(obs, out.action)
-    torch.testing.assert_close(logp, out.logprob)
-    torch.testing.assert_close(v, p.value(obs))
+    actions, logprobs = _sample(p, obs)
+    assert actions.dtype == torch.int64 and set(actions.tolist()) == {0, 1}
+    logp, ent, v = p.evaluate(obs, actions)
+    torch.testing.assert_close(logp, logprobs, rtol=1e-5, atol=1e-5)  # the sampler's log-prob is the loss's
     assert torch.all(ent <= math.log(2) + 1e-6)
+    # sampling follows the policy: skew the logits and count
+    with torch.no_grad():
+        p.actor[-1].bias.copy_(torch.tensor([0.0, math.log(3.0)]))  # P(1) ~ 0.75, seen by the sampler at once
+    actions, _ = _sample(p, torch.zeros(4000, 4))
+    assert abs(actions.float().mean().item() - 0.75) < 0.03
 
 
 def test_continuous_head_is_gaussian_with_state_independent_log_std(lunar):
     p = build_policy("small", lunar.observation_space, lunar.action_space, 0)
     assert p.actor_logstd.shape == (2,) and torch.all(p.actor_logstd == 0)
-    obs = torch.randn(32, 8)
+    obs = torch.randn(2000, 8)
     d = p.distribution(obs)
     assert isinstance(d, torch.distributions.Normal)
-    torch.testing.assert_close(d.scale, torch.ones(32, 2))  # same std for every state
-    out = p.act(obs, torch.Generator().manual_seed(0))
-    assert out.action.shape == (32, 2)
-    logp, _, _ = p.evaluate(obs, out.action)
-    torch.testing.assert_close(logp, out.logprob, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(d.scale, torch.ones(2000, 2))  # same std for every state
+    actions, logprobs = _sample(p, obs)
+    assert actions.shape == (2000, 2)
+    logp, _, _ = p.evaluate(obs, actions)
+    torch.testing.assert_close(logp, logprobs, rtol=1e-5, atol=1e-5)
+    noise = actions - d.mean
+    assert abs(noise.std().item() - 1.0) < 0.05 and abs(noise.mean().item()) < 0.05
 
 
 class _RecordActions(gym.ActionWrapper):
@@ -89,7 +102,7 @@ def test_actions_are_clipped_for_the_env_but_stored_raw():
     with torch.no_grad():
         p.actor_logstd.fill_(1.0)  # std e: many samples fall outside [-1, 1]
     cfg = PPOConfig(min_steps=200, min_episodes=0)
-    ro = collect_rollout(p, EnvState(env=env, obs=env.reset(seed=0)[0]), cfg, torch.Generator().manual_seed(0))
+    ro = collect_rollout(p, EnvState(env=env, obs=env.reset(seed=0)[0]), cfg, np.random.default_rng(0))
     seen = np.stack(env.seen)
     assert np.abs(ro.actions.numpy()).max() > 1.5  # raw samples kept for the log-prob
     assert np.abs(seen).max() <= 1.0  # the env only ever got clipped actions
@@ -147,7 +160,7 @@ def test_rollout_bootstraps_truncated_steps_from_v_of_the_final_obs():
     with torch.no_grad():  # a value function that is far from zero, so bootstraps are visible
         p.critic[-1].bias.fill_(10.0)
     cfg = PPOConfig(min_steps=300, min_episodes=2, gamma=0.99, gae_lambda=0.95)
-    ro = collect_rollout(p, EnvState.start(env), cfg, torch.Generator().manual_seed(0))
+    ro = collect_rollout(p, EnvState.start(env), cfg, np.random.default_rng(0))
     v = ro.values.double().numpy()
     adv = ro.advantages.double().numpy()
     trunc = ro.ends & ~ro.terminated
@@ -166,7 +179,7 @@ def test_rollout_rule_whichever_happens_last(cartpole, min_steps, min_episodes):
     p = build_policy("small", cartpole.observation_space, cartpole.action_space, 0)
     cfg = PPOConfig(min_steps=min_steps, min_episodes=min_episodes)
     state = EnvState.start(cartpole)
-    ro = collect_rollout(p, state, cfg, torch.Generator().manual_seed(0))
+    ro = collect_rollout(p, state, cfg, np.random.default_rng(0))
     assert ro.env_steps >= min_steps and len(ro.episode_returns) >= min_episodes
     assert len(ro) == ro.env_steps == ro.advantages.shape[0]
     if min_steps == 2000:  # short random episodes: the step count is reached last
@@ -178,12 +191,12 @@ def test_rollout_rule_whichever_happens_last(cartpole, min_steps, min_episodes):
     assert ro.mean_return == pytest.approx(np.mean(ro.episode_lengths))
     # the unfinished tail continues in the next rollout
     tail = state.episode_length
-    ro2 = collect_rollout(p, state, cfg, torch.Generator().manual_seed(1))
+    ro2 = collect_rollout(p, state, cfg, np.random.default_rng(1))
     assert ro2.episode_lengths[0] >= tail
 
 
 def test_minibatches_partition_the_rollout():
-    parts = minibatch_indices(2001, 4, torch.Generator().manual_seed(0))
+    parts = minibatch_indices(2001, 4, np.random.default_rng(0))
     assert len(parts) == 4
     assert sorted(torch.cat(parts).tolist()) == list(range(2001))
 
@@ -237,7 +250,7 @@ def test_obs_norm_is_on_for_mujoco_only():
 def test_gradients_are_clipped_and_cover_every_parameter(lunar):
     p = build_policy("small", lunar.observation_space, lunar.action_space, 0)
     cfg = PPOConfig(min_steps=300, min_episodes=0)
-    ro = collect_rollout(p, EnvState(env=lunar, obs=lunar.reset(seed=1)[0]), cfg, torch.Generator().manual_seed(0))
+    ro = collect_rollout(p, EnvState(env=lunar, obs=lunar.reset(seed=1)[0]), cfg, np.random.default_rng(0))
     loss, grads, info = compute_gradients(p, ro, torch.arange(len(ro)), cfg)
     assert set(grads) == {n for n, _ in p.named_parameters()}
     assert math.isfinite(loss) and info["grad_norm"] > cfg.max_grad_norm  # value loss is large at init
@@ -253,9 +266,9 @@ def test_gradients_are_clipped_and_cover_every_parameter(lunar):
 
 @pytest.mark.slow
 def test_local_ppo_learns_cartpole():
-    # The defaults (K = 10 full-batch epochs, Adam lr 3e-3). Measured: seed 0 reaches a
-    # mean of 195 over the last 20 episodes after 11 rollouts / 100 Adam steps (22k env
-    # steps); seeds 0-5 need 70-110 steps. The bound of 300 steps leaves ~3x headroom.
+    # The defaults (K = 10 full-batch epochs, Adam lr 5e-3). Measured: seed 0 reaches a
+    # mean of 195 over the last 20 episodes after 13 rollouts / 120 Adam steps (26k env
+    # steps, ~3 s); seeds 0-5 need 70-150 steps. The bound of 300 steps leaves 2.5x headroom.
     torch.set_num_threads(1)
     r = train_local("CartPole-v1", None, PPOConfig(), "small", seed=0, target=195.0, window=20, max_updates=300)
     assert r.solved, r

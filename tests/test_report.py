@@ -156,6 +156,7 @@ def test_steps_summary_and_percent():
     assert stats.steps_percent(base, rw)[0] == pytest.approx(104.27, abs=0.01)  # paper 104.28
     assert stats.steps_percent(stats.StepsSummary(829, 1500, 10, 10), stats.StepsSummary(1137, 1500, 10, 10))[0] == pytest.approx(72.9, abs=0.05)
     assert stats.steps_percent(base, never) == (0.0, "0.0%")
+    assert stats.steps_percent(never, never) == (None, "n/a")
     lower = stats.steps_percent(never, rw)
     assert lower[1].startswith(">") and lower[0] == pytest.approx(100 * 600 / 117)
 
@@ -207,6 +208,10 @@ def _need_rliable():
     err = stats.rliable_error()
     if err:
         pytest.fail(f"rliable does not import in this environment ({err}); with pandas 3 arch 7.x breaks: pin pandas<3")
+
+
+def test_rliable_imports():
+    _need_rliable()
 
 
 def test_iqm_interval_of_constant_scores():
@@ -359,17 +364,21 @@ def test_report_end_to_end(tmp_path):
     assert "LunarLander-v3-continuous/l-weighted/medium/seed2" in md
     # sections
     for heading in ("## Steps to the reward threshold", "## Spread across seeds", "## Interquartile mean and probability of improvement",
-                    "### All environments (normalised per environment)", "## Network size", "## Softmax (normalized) weights",
-                    "## Definitions", "## Missing and incomplete runs"):
+                    "## Network size", "## Softmax (normalized) weights", "## Definitions", "## Missing and incomplete runs"):
         assert heading in md, heading
-    assert "rliable could not be imported" not in md
-    # P(l-weighted > sum) on CartPole: fully separated (232 vs 208 +- 1) -> 1.00 [1.00, 1.00]
-    cart_rl = md.split("### CartPole-v1 (small network)")[-1].split("###")[0]
-    assert "| L-Weighted | 3 |" in cart_rl and "1.00 [1.00, 1.00]" in cart_rl
+    figures = ["curves_CartPole-v1_small.png", "curves_LunarLander-v3-continuous_small.png", "netsize_LunarLander-v3-continuous.png",
+               "softmax_LunarLander-v3-continuous_small_r-weighted.png", "bars_vs_sum.png"]
+    if stats.rliable_error():  # reported as missing (test_rliable_imports fails on its own)
+        assert "rliable could not be imported" in md
+    else:
+        assert "### All environments (normalised per environment)" in md
+        # P(l-weighted > sum) on CartPole: fully separated (232 vs 208 +- 1) -> 1.00 [1.00, 1.00]
+        cart_rl = md.split("### CartPole-v1 (small network)")[-1].split("###")[0]
+        assert "| L-Weighted | 3 |" in cart_rl and "1.00 [1.00, 1.00]" in cart_rl
+        figures.append("probability_of_improvement.png")
 
     pngs = sorted(p.name for p in out.glob("*.png"))
-    for name in ("curves_CartPole-v1_small.png", "curves_LunarLander-v3-continuous_small.png", "netsize_LunarLander-v3-continuous.png",
-                 "softmax_LunarLander-v3-continuous_small_r-weighted.png", "bars_vs_sum.png", "probability_of_improvement.png"):
+    for name in figures:
         assert name in pngs, (name, pngs)
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
@@ -393,3 +402,21 @@ def test_report_without_experiment_json_and_with_nothing(tmp_path):
     p = argparse.ArgumentParser()
     report.add_arguments(p)
     assert report.run(p.parse_args([str(tmp_path / "empty"), "--out", str(out)])) == 2
+
+
+def test_report_marks_missing_cells_and_invents_nothing(tmp_path):
+    import shutil
+
+    exp = synthetic_experiment(tmp_path)
+    shutil.rmtree(exp / "runs" / "LunarLander-v3-continuous")
+    shutil.rmtree(exp / "runs" / "CartPole-v1" / "sum")
+    out = tmp_path / "out"
+    md = report.Report(logs.load_experiment(exp), report.Options(out, reps=50)).write().read_text()
+    assert "| Baseline-sum | missing | missing | 0/3 |" in md
+    assert "| L-Weighted | 232.75 (n/a) | 435.25 (n/a) | 3/3 |" in md  # no baseline: no percentage
+    ll = md.split("### LunarLander-v3-continuous (small network)")[1].split("##")[0]
+    assert ll.count("| missing | missing | 0/3 |") == 3
+    assert "| CartPole-v1/sum/small | 0, 1, 2 |" in md and "| LunarLander-v3-continuous/sum/medium | 0, 1, 2 |" in md
+    assert "22 run(s) of the grid have no finished round log" in md
+    pngs = {p.name for p in out.glob("*.png")}
+    assert pngs == {"curves_CartPole-v1_small.png"}  # nothing drawn for cells without runs

@@ -161,10 +161,10 @@ def test_stale_push_pulls_the_latest_and_goes_on(make_server):
     # w1's rollouts take far longer than the barrier timeout: rounds close without it,
     # its pushes are refused as stale and it carries on from the latest weights.
     s = make_server(workers=2, min_workers=1, aggregator="avg", barrier_timeout=0.3)
-    slow_cfg = PPOConfig(**{**FAST, "min_steps": 6000})
+    slow_cfg = PPOConfig(**{**FAST, "min_steps": 30000})  # ~1 s of CartPole: several barrier timeouts
     fast_cfg = PPOConfig(**FAST)
     ws = [Worker(WorkerConfig(server=s.address, name=n, ppo=c, quiet=True, max_rounds=r, pull_timeout=60))
-          for n, c, r in (("w0", fast_cfg, 12), ("w1", slow_cfg, 3))]
+          for n, c, r in (("w0", fast_cfg, 20), ("w1", slow_cfg, 3))]
     rcs: dict[str, object] = {}
     threads = [threading.Thread(target=lambda w=w: rcs.setdefault(w.cfg.name, w.run()), daemon=True) for w in ws]
     for t in threads:
@@ -223,3 +223,27 @@ def test_killed_worker_restarts_under_its_name_and_the_run_carries_on(make_serve
             f.close()
     out = (tmp_path / "w1b.log").read_text()
     assert "9155 parameters" in out  # the start line (CartPole, small)
+
+
+def test_cli_flags_read_their_defaults_from_the_environment(monkeypatch):
+    import argparse
+
+    from rlps.worker.cli import add_arguments, worker_config_from_args
+
+    monkeypatch.setenv("RLPS_SERVER", "ps:6000")
+    monkeypatch.setenv("RLPS_ENV", "LunarLander-v3")
+    monkeypatch.setenv("RLPS_ENV_KWARGS", '{"continuous": true}')
+    monkeypatch.setenv("RLPS_EPOCHS", "3")
+    monkeypatch.setenv("RLPS_LOCAL_LR", "0.01")
+    monkeypatch.setenv("RLPS_NORM_ADV", "false")
+    monkeypatch.setenv("RLPS_SEED", "9")
+    p = argparse.ArgumentParser()
+    add_arguments(p, exclude={"--metrics-port"})
+    cfg = worker_config_from_args(p.parse_args(["--minibatches", "2"]))
+    assert (cfg.server, cfg.env_id, cfg.env_kwargs, cfg.seed) == ("ps:6000", "LunarLander-v3", {"continuous": True}, 9)
+    assert (cfg.ppo.epochs, cfg.ppo.lr, cfg.ppo.norm_adv, cfg.ppo.minibatches) == (3, 0.01, False, 2)
+    assert cfg.metrics_port == 0 and "metrics_port" not in vars(p.parse_args([]))
+    # the command line wins over the environment
+    assert worker_config_from_args(p.parse_args(["--epochs", "5"])).ppo.epochs == 5
+    # every flag is documented
+    assert all(a.help for a in p._actions)

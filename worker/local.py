@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from rlps.worker.envs import ObsNorm, make_env
-from rlps.worker.nets import build_policy, parameter_count
+from rlps.worker.nets import build_policy
 from rlps.worker.ppo import EnvState, PPOConfig, collect_rollout, compute_gradients, minibatch_indices
 
 
@@ -32,7 +32,7 @@ class LocalResult:
     env_steps: int
     seconds: float
     running_return: float     # mean return of the last ``window`` finished episodes
-    history: list[tuple[int, float]] = field(default_factory=list)  # (env_steps, rollout mean return)
+    history: list[tuple[int, float, float]] = field(default_factory=list)  # (env_steps, rollout mean return, seconds)
 
 
 def train_local(
@@ -56,12 +56,12 @@ def train_local(
     wseed = np.random.SeedSequence([seed, 0]).generate_state(2)
     env = make_env(env_id, env_kwargs, int(wseed[0]))
     policy = build_policy(net, env.observation_space, env.action_space, seed)
-    gen = torch.Generator().manual_seed(int(wseed[1]))
+    gen = np.random.default_rng(int(wseed[1]))
     norm = ObsNorm(policy.obs_dim) if obs_norm else None
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
     state = EnvState.start(env)
     recent: deque[float] = deque(maxlen=window)
-    hist: list[tuple[int, float]] = []
+    hist: list[tuple[int, float, float]] = []
     updates = rollouts = steps = 0
     t0 = time.perf_counter()
     solved = False
@@ -76,7 +76,7 @@ def train_local(
         rollouts += 1
         steps += ro.env_steps
         recent.extend(ro.episode_returns)
-        hist.append((steps, ro.mean_return))
+        hist.append((steps, ro.mean_return, time.perf_counter() - t0))
         running = float(np.mean(recent)) if recent else float("nan")
         if log:
             log(f"rollout {rollouts:4d} steps {steps:7d} updates {updates:5d} return {ro.mean_return:8.1f} running {running:8.1f}")

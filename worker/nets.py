@@ -30,7 +30,6 @@ server takes, the run starts from the same point).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -57,14 +56,6 @@ def _mlp(sizes: list[int], out_gain: float, generator: torch.Generator) -> nn.Se
         if not last:
             layers.append(nn.Tanh())
     return nn.Sequential(*layers)
-
-
-@dataclass
-class PolicyOutput:
-    """What one forward pass gives the rollout: sampled actions and their statistics."""
-
-    action: torch.Tensor  # raw sample (not clipped): its log-prob is what PPO's ratio needs
-    logprob: torch.Tensor
 
 
 class ActorCritic(nn.Module):
@@ -107,24 +98,47 @@ class ActorCritic(nn.Module):
             logprob, entropy = dist.log_prob(actions).sum(-1), dist.entropy().sum(-1)
         return logprob, entropy, self.value(obs)
 
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, generator: torch.Generator) -> PolicyOutput:
-        """Sample actions with an explicit generator, so that a worker's rollouts
-        depend only on its seed and the weights it pulled (reproducible runs).
-        The critic is not evaluated here: the rollout computes all values in one
-        batched forward pass at its end."""
-        out = self.actor(obs)
+    def sampler(self) -> "NumpyActor":
+        """The per-step action sampler of the rollout (see NumpyActor)."""
+        return NumpyActor(self)
+
+
+class NumpyActor:
+    """Samples one action per env step with a NumPy forward pass of the actor.
+
+    Why NumPy: for networks this small a torch call costs more than the env
+    step. bench/bench_worker.py measured CartPole + small net at ~15k steps/s
+    with a torch forward and sampling per step, ~50k steps/s with this one
+    (torch.multinomial alone is ~50 us a call). The arrays are views of the
+    torch parameters (shared memory), so weights loaded or stepped in place on
+    the module are seen here at once. Sampling uses an explicit NumPy
+    generator, so a worker's rollouts depend only on its seed and the weights it
+    pulled. The log-prob is the one ``ActorCritic.evaluate`` computes (float32
+    rounding aside).
+    """
+
+    def __init__(self, policy: ActorCritic) -> None:
+        linears = [m for m in policy.actor if isinstance(m, nn.Linear)]
+        self.layers = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in linears]
+        self.discrete = policy.discrete
+        self.logstd = None if policy.discrete else policy.actor_logstd.detach().numpy()
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray | int, float]:
+        """(raw action, its log-prob) for one float32 observation."""
+        h = obs
+        for w, b in self.layers[:-1]:
+            h = np.tanh(w @ h + b)
+        w, b = self.layers[-1]
+        out = w @ h + b
         if self.discrete:
-            logp_all = torch.log_softmax(out, dim=-1)
-            action = torch.multinomial(logp_all.exp(), 1, generator=generator).squeeze(-1)
-            logprob = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        else:
-            std = self.actor_logstd.exp()
-            noise = torch.randn(out.shape, generator=generator)
-            action = out + std * noise
-            # log N(a; mu, std) summed over the action dims
-            logprob = (-0.5 * noise.pow(2) - self.actor_logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
-        return PolicyOutput(action=action, logprob=logprob)
+            z = out - out.max()
+            cdf = np.cumsum(np.exp(z))
+            a = min(int(np.searchsorted(cdf, rng.random() * cdf[-1], side="right")), len(out) - 1)
+            return a, float(z[a]) - math.log(float(cdf[-1]))
+        noise = rng.standard_normal(out.shape[0]).astype(np.float32)
+        action = out + np.exp(self.logstd) * noise
+        logp = float(np.sum(-0.5 * noise.astype(np.float64) ** 2 - self.logstd - 0.5 * math.log(2 * math.pi)))
+        return action, logp
 
 
 def space_dims(observation_space: gym.Space) -> int:

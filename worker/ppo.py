@@ -67,7 +67,7 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     norm_adv: bool = True
     reward_scale: float = 1.0    # rewards are multiplied by this for GAE and the value loss only
-    lr: float = 3e-3             # local Adam (FedAvg, local.py); pair with the server's --lr 3e-3
+    lr: float = 5e-3             # local Adam (FedAvg, local.py); pair with the server's --lr 5e-3 (CartPole)
     adam_eps: float = 1e-5
 
 
@@ -146,11 +146,12 @@ def collect_rollout(
     policy: ActorCritic,
     state: EnvState,
     cfg: PPOConfig,
-    generator: torch.Generator,
+    rng: np.random.Generator,
     obs_norm: ObsNorm | None = None,
 ) -> Rollout:
     """Run the rollout rule with the current weights and compute GAE."""
     t0 = time.perf_counter()
+    actor = policy.sampler()
     env = state.env
     box = isinstance(env.action_space, gym.spaces.Box)
     low = env.action_space.low if box else None
@@ -168,13 +169,11 @@ def collect_rollout(
         x = prep(state.obs)
         if obs_norm is not None:
             obs_norm.observe(state.obs)
-        out = policy.act(torch.from_numpy(x), generator)
-        a = out.action.numpy()
-        env_action = np.clip(a, low, high) if box else int(a)
-        next_obs, reward, terminated, truncated, _ = env.step(env_action)
+        a, logp = actor(x, rng)
+        next_obs, reward, terminated, truncated, _ = env.step(np.clip(a, low, high) if box else a)
         obs_l.append(x)
         act_l.append(a)
-        logp_l.append(float(out.logprob))
+        logp_l.append(logp)
         rew_l.append(float(reward))
         term_l.append(bool(terminated))
         state.episode_return += float(reward)
@@ -229,11 +228,11 @@ def collect_rollout(
 # --------------------------------------------------------------------------- loss and gradient
 
 
-def minibatch_indices(n: int, minibatches: int, generator: torch.Generator) -> list[torch.Tensor]:
+def minibatch_indices(n: int, minibatches: int, rng: np.random.Generator) -> list[torch.Tensor]:
     """A fresh random split of the rollout into ``minibatches`` parts (one per push)."""
     if minibatches <= 1:
         return [torch.arange(n)]
-    return list(torch.randperm(n, generator=generator).tensor_split(minibatches))
+    return list(torch.from_numpy(rng.permutation(n)).tensor_split(minibatches))
 
 
 def ppo_loss(policy: ActorCritic, rollout: Rollout, idx: torch.Tensor, cfg: PPOConfig) -> tuple[torch.Tensor, dict[str, float]]:

@@ -13,8 +13,8 @@ are ordinary `rlps worker` processes, exactly as in a cluster. The run folder
     done.json          why and when the run stopped (written last)
     worker-<i>.log     each worker's output
 
-Stop rule: the mean of `reward_mean` over the last `--target-window` rounds
-reaches `--target-reward` (default: the environment's reward_threshold, 475
+Stop rule: the mean of `reward_mean` over the last `--target-window` rollouts
+(rounds that carry new environment steps) reaches `--target-reward` (default: the environment's reward_threshold, 475
 for CartPole-v1), or a budget (`--max-rounds`, `--max-env-steps`,
 `--max-seconds`) runs out.
 """
@@ -62,8 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--target-reward", type=_target, default=env_default("target_reward", None),
                    help="stop when the mean reward over --target-window rounds reaches this "
                         "(default: the environment's reward_threshold; 'none' never stops early)")
-    g.add_argument("--target-window", type=int, default=env_default("target_window", 10),
-                   help="rounds averaged for the stop rule")
+    g.add_argument("--target-window", type=int, default=env_default("target_window", 5),
+                   help="rollouts averaged for the stop rule (rounds that carry new env steps; the K epochs of "
+                        "one rollout repeat its reward)")
     g.add_argument("--max-rounds", type=int, default=env_default("max_rounds", 2000),
                    help="round budget (0: none); with an env-step budget, set it to 0 so it does not cut first")
     g.add_argument("--max-env-steps", type=int, default=env_default("max_env_steps", 0),
@@ -176,11 +177,12 @@ class Run:
     # ------------------------------------------------------------ round events
     def on_round(self, r: RoundRecord) -> None:
         self.last = r
-        self.recent.append(r.reward_mean)
+        if r.round_env_steps > 0 or not self.recent:  # one entry per rollout, not per epoch
+            self.recent.append(r.reward_mean)
         running = sum(self.recent) / len(self.recent)
         a = self.args
         if self.target is not None and len(self.recent) == self.recent.maxlen and running >= self.target:
-            self._finish(f"target reward {self.target:g} reached (mean {running:.1f} over {len(self.recent)} rounds)")
+            self._finish(f"target reward {self.target:g} reached (mean {running:.1f} over {len(self.recent)} rollouts)")
         elif a.max_rounds and r.version >= a.max_rounds:
             self._finish(f"round budget {a.max_rounds} used")
         elif a.max_env_steps and r.env_steps >= a.max_env_steps:

@@ -121,9 +121,9 @@ class Stop(BaseException):
 
 
 def worker_seeds(run_seed: int, index: int) -> tuple[int, int]:
-    """(env seed, torch generator seed) of worker ``index`` in a run."""
-    env_seed, torch_seed = np.random.SeedSequence([int(run_seed), int(index)]).generate_state(2)
-    return int(env_seed), int(torch_seed)
+    """(env seed, sampling seed) of worker ``index`` in a run."""
+    env_seed, sample_seed = np.random.SeedSequence([int(run_seed), int(index)]).generate_state(2)
+    return int(env_seed), int(sample_seed)
 
 
 class Worker:
@@ -198,7 +198,7 @@ class Worker:
                 tensors=self.layout(shape_policy, norm), statistics=set(OBS_NORM_NAMES) if norm else set()
             )
             run_seed = cfg.seed if cfg.seed is not None else int(info.settings.seed)
-            env_seed, torch_seed = worker_seeds(run_seed, info.worker_index)
+            env_seed, sample_seed = worker_seeds(run_seed, info.worker_index)
             policy = build_policy(cfg.net, env.observation_space, env.action_space, run_seed)
             print(
                 f"rlps worker {cfg.name or info.worker_id} (index {info.worker_index}): {cfg.env_id}, "
@@ -209,7 +209,7 @@ class Worker:
             if info.needs_initial_weights:
                 client.propose_initial(self.layout(policy, norm))
             seed_env(env, env_seed)
-            gen = torch.Generator().manual_seed(torch_seed)
+            gen = np.random.default_rng(sample_seed)
             fedavg = str(info.settings.update_kind).lower().endswith("parameters")
             self.loop(client, env, policy, norm, gen, fedavg)
         except Stop:
@@ -232,7 +232,7 @@ class Worker:
                 signal.signal(s, h)
         return 0
 
-    def loop(self, client: Any, env: Any, policy: ActorCritic, norm: ObsNorm | None, gen: torch.Generator, fedavg: bool) -> None:
+    def loop(self, client: Any, env: Any, policy: ActorCritic, norm: ObsNorm | None, gen: np.random.Generator, fedavg: bool) -> None:
         cfg, ppo, m = self.cfg, self.cfg.ppo, self.metrics
         w = self.pull(client, 0)
         self.load(policy, norm, w.tensors)

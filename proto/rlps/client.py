@@ -188,7 +188,7 @@ class ParameterServerClient:
 
     # ----------------------------------------------------------- weights
     def pull(self, min_version: int = 0, timeout: float | None = None) -> Weights:
-        """The weights of the lowest released version >= min_version (waits at the barrier)."""
+        """The latest released weights, once their version is >= min_version (waits at the barrier)."""
         deadline = timeout if timeout is not None else self.pull_timeout
 
         def once() -> Weights:
