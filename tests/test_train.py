@@ -1,0 +1,56 @@
+"""`rlps train` end to end: a real server, real worker processes, real CartPole."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from safetensors import safe_open
+
+
+def train(tmp_path: Path, *args: str, timeout: int = 300) -> tuple[Path, dict]:
+    run_dir = tmp_path / "run"
+    out = subprocess.run([sys.executable, "-m", "rlps.cli", "train", "--no-progress", "--run-dir", str(run_dir),
+                          *args], capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return run_dir, json.loads((run_dir / "done.json").read_text())
+
+
+def test_run_folder_holds_everything(tmp_path):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('workers = 2\naggregator = "r-weighted"\nmax-rounds = 25\nseed = 3\n')
+    run_dir, done = train(tmp_path, "--config", str(cfg), "--epochs", "5")
+    settings = json.loads((run_dir / "settings.json").read_text())
+    # The config file set these; the command line set epochs.
+    assert settings["workers"] == 2 and settings["aggregator"] == "r-weighted" and settings["seed"] == 3
+    assert settings["epochs"] == 5 and settings["env"] == "CartPole-v1"
+    rows = [json.loads(line) for line in (run_dir / "rounds.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == list(range(25)) and rows[-1]["version"] == 25
+    for r in rows:
+        assert {"round", "version", "time", "env_steps", "reward_mean", "loss_mean", "workers"} <= r.keys()
+        assert len(r["workers"]) == 2
+        assert {w["index"] for w in r["workers"]} == {0, 1}
+        assert sum(w["weight"] for w in r["workers"]) == pytest.approx(2.0)  # r-weighted, h = k
+    assert rows[0]["round_env_steps"] >= 2 * 2000 and rows[1]["round_env_steps"] == 0  # K epochs per rollout
+    assert rows[-1]["env_steps"] == sum(r["round_env_steps"] for r in rows)
+    with safe_open(str(run_dir / "final.safetensors"), framework="pt") as f:
+        assert f.metadata()["version"] == "25"
+        assert any(k.startswith("param/") for k in f.keys())
+    assert (run_dir / "reward_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert done["complete"] and done["reason"] == "round budget 25 used" and done["rounds"] == 25
+    assert done["worker_exit_codes"] == [0, 0]
+    assert (run_dir / "worker-0.log").read_text().count("rlps worker") == 1
+
+
+def test_cartpole_learns_through_the_server(tmp_path):
+    """2 workers, seed 0: average return >= 195 within 400 rounds.
+
+    Measured: seeds 0, 1, 2 need 81, 81 and 101 rounds (36k-44k env steps, 6-9 s); 400 leaves a 4x margin.
+    """
+    run_dir, done = train(tmp_path, "--workers", "2", "--seed", "0", "--target-reward", "195",
+                          "--max-rounds", "400")
+    assert done["solved"], done
+    assert done["running_reward"] >= 195 and done["rounds"] <= 400
