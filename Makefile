@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TRAIN_ARGS ?=
 
-.PHONY: all venv train test test-fast test-docker proto check-proto bench clean
+.PHONY: all venv system-packages train test test-docker test-netns test-deploy proto bench clean
 
 all: test
 
@@ -24,14 +24,33 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 venv: $(STAMP)
 
+# Debian packages the container tests use (the Docker engine, debootstrap for a base
+# image where none can be pulled, Prometheus and promtool). Only as root and only when
+# missing; without the package index the docker test says so and is skipped.
+SYSTEM_STAMP := $(VENV)/.system-packages
+$(SYSTEM_STAMP): | $(BIN)/python
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	   ! (command -v dockerd && command -v debootstrap && command -v promtool) >/dev/null; then \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	     docker.io docker-compose debootstrap prometheus iproute2 >/dev/null) \
+	  || echo "Debian packages unavailable: the docker test will be skipped"; fi
+	touch $(SYSTEM_STAMP)
+
+system-packages: $(SYSTEM_STAMP)
+
 train: $(STAMP)
 	$(BIN)/rlps train $(TRAIN_ARGS)
 
-test: $(STAMP)
+test: $(STAMP) $(SYSTEM_STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
+# Subsets of `make test`:
 test-docker: $(STAMP)
 	$(BIN)/python -m pytest -q -m docker tests/test_compose_docker.py
+test-netns: $(STAMP)
+	$(BIN)/python -m pytest -q -m netns tests/test_netns.py
+test-deploy: $(STAMP)
+	$(BIN)/python -m pytest -q tests/test_manifests.py
 
 # Regenerate the Python code of the contract (committed; a test checks it is current).
 proto: $(STAMP)
@@ -39,7 +58,8 @@ proto: $(STAMP)
 	  --pyi_out=proto proto/rlps/v1/parameter_server.proto
 
 bench: $(STAMP)
-	$(BIN)/python bench/run_all.py
+	$(BIN)/python bench/bench_server.py
+	$(BIN)/python bench/bench_worker.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -45,6 +45,7 @@ services:
       RLPS_AGGREGATOR: ${RLPS_AGGREGATOR:-l-weighted}
       RLPS_SEED: ${RLPS_SEED:-0}
       RLPS_CHECKPOINT_INTERVAL: ${RLPS_CHECKPOINT_INTERVAL:-1}
+      RLPS_TOKEN: ${RLPS_TOKEN:-}          # empty: no token
     volumes:
       - checkpoints:/var/lib/rlps/checkpoints
     ports:
@@ -62,11 +63,14 @@ services:
     <<: *rlps-image
     command: ["worker"]
     environment:
-      RLPS_SERVER: parameter-server:50051
+      RLPS_SERVER: ${RLPS_SERVER:-parameter-server:50051}   # another machine: RLPS_SERVER=host:50051
+      RLPS_NAME: "{hostname}"   # the container's hostname survives restarts: a restarted worker rejoins as itself
       RLPS_ENV: ${RLPS_ENV:-CartPole-v1}
       RLPS_NET: ${RLPS_NET:-small}
       RLPS_METRICS_PORT: "9100"
-      OMP_NUM_THREADS: ${RLPS_TORCH_THREADS:-1}
+      RLPS_TORCH_THREADS: ${RLPS_TORCH_THREADS:-1}
+      RLPS_TOKEN: ${RLPS_TOKEN:-}
+      OMP_NUM_THREADS: "1"
     depends_on:
       parameter-server:
         condition: service_healthy

@@ -568,7 +568,7 @@ class Report:
         return self._save(fig, _safe_name(name), f"{cell.env} {cell.net}")
 
     def netsize_figure(self, env: str, nets: Sequence[str]) -> str | None:
-        if not self.opt.figures:
+        if not self.opt.figures or not any(self.cells[(env, n)].rules for n in nets):
             return None
         plt = self._plt()
         fig, axes = plt.subplots(1, len(nets), figsize=(5 * len(nets), 4), sharey=True, squeeze=False)
@@ -580,7 +580,7 @@ class Report:
         return self._save(fig, _safe_name(f"netsize_{env}.png"), f"{env} network sizes")
 
     def bars_figure(self, cells: Sequence[Cell], rules: Sequence[str]) -> str | None:
-        if not self.opt.figures or not rules:
+        if not self.opt.figures or not rules or not any(BASELINE in c.rules for c in cells):
             return None
         plt = self._plt()
         from matplotlib.patches import Patch
@@ -690,10 +690,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Flags of ``rlps report`` (for the lead's rlps.cli)."""
     p.description = "Write REPORT.md and PNG figures (the paper's tables, rliable intervals) from an experiment folder's round logs."
     p.add_argument("expdir", help="experiment folder written by `rlps experiment` (runs/<env>/<rule>/<net>/seed<k>/rounds.jsonl)")
-    p.add_argument("--out", default="docs/results", help="output folder (default docs/results)")
-    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
-    p.add_argument("--end-fraction", type=float, default=stats.END_FRACTION, help="share of the last rounds that make R̄_end (default 0.1)")
+    p.add_argument("--out", default="docs/results", help="output folder")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
+    p.add_argument("--end-fraction", type=float, default=stats.END_FRACTION, help="share of the last rounds that make R̄_end")
     p.add_argument("--threshold", action="append", default=[], metavar="ENV=VALUE", help="override a reward threshold (repeatable)")
     p.add_argument("--no-figures", action="store_true", help="tables only")
 

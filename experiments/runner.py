@@ -278,7 +278,7 @@ def merge_runs(stored: dict[str, Any] | None, new_runs: Sequence[RunSpec]) -> li
 @contextlib.contextmanager
 def exclusive_lock(expdir: Path) -> Iterator[None]:
     expdir.mkdir(parents=True, exist_ok=True)
-    f = (expdir / ".lock").open("w")
+    f = (expdir / ".lock").open("a+")
     try:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -286,6 +286,7 @@ def exclusive_lock(expdir: Path) -> Iterator[None]:
             if e.errno in (errno.EAGAIN, errno.EACCES):
                 raise RuntimeError(f"another `rlps experiment` is running on {expdir}") from None
             raise
+        f.truncate(0)
         f.write(f"{os.getpid()}\n")
         f.flush()
         yield
@@ -520,8 +521,9 @@ class Scheduler:
         env["PYTHONUNBUFFERED"] = "1"
         logp = self.log_path(run)
         logp.parent.mkdir(parents=True, exist_ok=True)
-        log = logp.open("wb")
-        log.write((" ".join(shlex.quote(a) for a in argv) + "\n").encode())
+        log = logp.open("ab")  # earlier attempts of a restarted run stay above
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        log.write((f"=== {stamp} " + " ".join(shlex.quote(a) for a in argv) + "\n").encode())
         log.flush()
         proc = subprocess.Popen(
             argv,
@@ -632,7 +634,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--no-progress", action="store_true", help="plain lines instead of the live view")
     r.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     r.add_argument("--estimate", action="store_true", help="measure one short real run per environment and network, print the grid's expected duration")
-    r.add_argument("--estimate-rounds", type=int, default=31, help="rounds of each measuring run (default 31: three rollouts at 10 epochs)")
+    r.add_argument("--estimate-rounds", type=int, default=31, help="rounds of each measuring run (31: three rollouts at 10 epochs)")
 
 
 def _resolve_runs(args: argparse.Namespace, expdir: Path) -> tuple[list[RunSpec], dict[str, Any] | None, Grid | None]:
@@ -678,7 +680,8 @@ def _save_experiment(expdir: Path, stored: dict[str, Any] | None, g: Grid | None
 
 
 def run(args: argparse.Namespace) -> int:
-    """``rlps experiment``; returns the exit code (0 all requested runs done, 1 some failed, 130 interrupted)."""
+    """``rlps experiment``; returns the exit code (0: every requested run done, 1: some failed,
+    2: bad arguments or folder in use, 128 + signal: interrupted)."""
     expdir = Path(args.expdir)
     try:
         runs, stored, g = _resolve_runs(args, expdir)
@@ -696,7 +699,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"done {len(done)}, cut off (will restart) {len(cut)}, to start {len(runs) - len(done) - len(cut)}; parallel {parallel}")
         for r in runs:
             state = "done" if r in done else "restart" if r in cut else "todo"
-            print(f"{state:8s} {r.key}: {' '.join(shlex.quote(a) for a in train_cmd + r.train_argv(expdir))}")
+            print(f"{state:8s} {r.key}: {' '.join(shlex.quote(a) for a in train_cmd + r.train_argv(expdir.resolve()))}")
         return 0
 
     try:

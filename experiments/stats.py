@@ -10,10 +10,14 @@ logs (``docs/round-log.md``). Definitions, which REPORT.md repeats:
   The paper calls it the "average end reward" without defining the window.
 * % of Baseline-sum: ``percent_of_baseline`` (the paper's rule for negative
   values, quoted there).
-* steps to threshold: ``steps_to_threshold`` (running score 0.9, in env steps).
-* variance table: ``mean_seed_std``.
+* steps to threshold: ``steps_to_threshold`` (running score 0.9 over the
+  rollouts, in cumulative env steps); per rule the median over runs
+  (``summarize_steps``), '+' where it was not reached.
+* variance table: ``mean_seed_std`` (a standard deviation across seeds).
 * IQM with 95 % stratified-bootstrap intervals and probability of improvement:
-  ``iqm_interval`` / ``improvement_interval`` (the rliable library).
+  ``iqm_interval`` / ``improvement_interval`` (the rliable library); across
+  environments on scores normalised by ``minmax_normalise``.
+* curves: ``mean_curve_ci`` (t interval of the mean over seeds).
 """
 
 from __future__ import annotations
@@ -206,11 +210,13 @@ def steps_percent(baseline: StepsSummary | None, rule: StepsSummary | None) -> t
     (faster than Baseline-sum -> above 100 %; R-Weighted LunarLander 122 / 117 =
     104.27 %, paper 104.28 %). A rule that never reached it gets 0.0 % (the
     paper's "150+ ... 0.0%"). If only the baseline never reached it, its
-    training length stands in and the value is a lower bound (prefix '>')."""
+    training length stands in and the value is a lower bound (prefix '>');
+    if neither did, n/a."""
     if baseline is None or rule is None:
         return None, "n/a"
     if rule.steps is None:
-        return 0.0, "0.0%"
+        # neither got there: nothing to compare
+        return (0.0, "0.0%") if baseline.steps is not None else (None, "n/a")
     if baseline.steps is None:
         v = 100.0 * baseline.length / rule.steps
         return v, f">{v:.2f}%"

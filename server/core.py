@@ -267,6 +267,7 @@ class ParameterServerCore:
         except BaseException:
             del self.arrivals[member.worker_id]
             arrival.done.set_result(False)
+            self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
             self._changed.notify()
             self._close_soon()
             raise

@@ -121,9 +121,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
 
         async def data() -> AsyncIterator[memoryview]:
-            # A push that stalls mid-stream would hold the barrier's staging buffer:
-            # each chunk gets the header timeout too.
-            limit = self.core.settings.header_timeout
+            # A push that stalls mid-stream would hold the barrier's staging buffer and
+            # the round: each chunk must arrive within the header timeout, and within
+            # the barrier timeout (a stalled push is a straggler).
+            limit = min(self.core.settings.header_timeout, self.core.settings.barrier_timeout)
             while True:
                 try:
                     msg = await asyncio.wait_for(stream.__anext__(), limit)

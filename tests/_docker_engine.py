@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
 import shutil
 import signal
@@ -177,8 +176,8 @@ class Dockerd:
             "--storage-driver=overlay2",
             "--log-level=warn",
             # containerd of its own, under our exec root
-            f"--containerd-namespace=rlps-test",
-            f"--containerd-plugins-namespace=rlps-test-plugins",
+            "--containerd-namespace=rlps-test",
+            "--containerd-plugins-namespace=rlps-test-plugins",
         ]
         log("starting " + " ".join(cmd))
         out = open(self.logfile, "ab")

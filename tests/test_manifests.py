@@ -576,4 +576,5 @@ def test_compose_services_run_as_written(tmp_path):
     ckpt_dir = next(p for p in vols if p in server["command"])
     n = int(worker["deploy"]["replicas"])
     run_and_check(tmp_path, server["command"], compose_env(server), worker["command"],
-                  [compose_env(worker) for _ in range(n)], ckpt_dir=ckpt_dir)
+                  # each container has its own hostname (RLPS_NAME={hostname})
+                  [dict(compose_env(worker), HOSTNAME=f"c0ffee{i}") for i in range(n)], ckpt_dir=ckpt_dir)

@@ -77,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser, exclude: Container[str] = ())
     a("--env", str, "CartPole-v1", "gymnasium environment id")
     a("--env-kwargs", str, "{}", 'JSON object of keyword arguments for gymnasium.make, e.g. \'{"continuous": true}\'')
     a("--name", str, "", "stable worker name; restarting under the same name resumes the same worker id, index "
-      "and seeds. Empty: the server assigns a fresh one")
+      "and seeds. '{hostname}' and '{pid}' are expanded. Empty: the server assigns a fresh one")
     a("--net", str, "small", "network size: small (~9k params), medium (~45k), large (~750k)", choices=sorted(NET_SIZES))
     a("--seed", int, None, "run seed (network init from it, env/sampling from it and the worker index); "
       "default: the server's seed")
@@ -110,6 +110,15 @@ def ppo_config_from_args(args: argparse.Namespace) -> PPOConfig:
     return PPOConfig(**values)
 
 
+def expand_name(name: str) -> str:
+    """``{hostname}`` and ``{pid}`` in --name: a container's hostname survives its restarts,
+    so ``RLPS_NAME={hostname}`` gives each replica a stable identity without per-replica config."""
+    import socket
+
+    host = os.environ.get("HOSTNAME") or socket.gethostname()  # Docker and Kubernetes set HOSTNAME
+    return name.replace("{hostname}", host).replace("{pid}", str(os.getpid()))
+
+
 def worker_config_from_args(args: argparse.Namespace) -> WorkerConfig:
     kwargs = args.env_kwargs
     if isinstance(kwargs, str):
@@ -121,7 +130,7 @@ def worker_config_from_args(args: argparse.Namespace) -> WorkerConfig:
         server=g("server", "localhost:50051"),
         env_id=g("env", "CartPole-v1"),
         env_kwargs=kwargs,
-        name=g("name", "") or "",
+        name=expand_name(g("name", "") or ""),
         net=g("net", "small"),
         seed=g("seed"),
         obs_norm=g("obs_norm", "auto"),
