@@ -264,30 +264,17 @@ class Worker:
 
     def gradient_rounds(self, client, policy, norm, ro: Rollout, gen, w, reward):
         """K epochs x M minibatches: one gradient push (one server round) each."""
-        from rlps.client import StalePushError
-
         ppo = self.cfg.ppo
         for _ in range(ppo.epochs):
             for idx in minibatch_indices(len(ro), ppo.minibatches, gen):
                 loss, grads, _ = compute_gradients(policy, ro, idx, ppo)
-                try:
-                    res = self.push(client, w.version, self.with_statistics(grads, norm), reward, loss, len(idx), "gradient")
-                except StalePushError:
-                    self.metrics.stale_pushes.inc()
-                    w = self.pull(client, w.version + 1)
-                    self.load(policy, norm, w.tensors)
-                    continue
-                self.accepted(norm, res)
-                if self.done():
+                w = self.exchange(client, policy, norm, w, grads, reward, loss, len(idx), "gradient")
+                if w is None:
                     return None
-                w = self.pull(client, max(int(res.next_version), w.version + 1))
-                self.load(policy, norm, w.tensors)
         return w
 
     def fedavg_round(self, client, policy, norm, ro: Rollout, gen, w, reward):
         """FedAvg: local Adam steps on the rollout, then one push of the parameters."""
-        from rlps.client import StalePushError
-
         ppo = self.cfg.ppo
         opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
         losses = []
@@ -297,10 +284,18 @@ class Worker:
                 opt.step()
                 losses.append(loss)
         params = {n: p.detach().clone() for n, p in policy.named_parameters()}
+        return self.exchange(client, policy, norm, w, params, reward, float(np.mean(losses)), len(ro), "parameters")
+
+    def exchange(self, client, policy, norm, w, update, reward, loss, samples, kind):
+        """Push one update for w.version, then pull and load the next version.
+
+        A stale push (the round closed without us) pulls the latest instead.
+        Returns the new weights, or None when --max-rounds is reached.
+        """
+        from rlps.client import StalePushError
+
         try:
-            res = self.push(
-                client, w.version, self.with_statistics(params, norm), reward, float(np.mean(losses)), len(ro), "parameters"
-            )
+            res = self.push(client, w.version, self.with_statistics(update, norm), reward, loss, samples, kind)
         except StalePushError:
             self.metrics.stale_pushes.inc()
             w = self.pull(client, w.version + 1)
