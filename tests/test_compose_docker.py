@@ -279,55 +279,77 @@ def round_log(stack) -> list[dict]:
     return [json.loads(line) for line in out.decode().splitlines() if line.strip()]
 
 
-def test_04_killed_worker_dropped_at_timeout_then_rejoins(stack):
+def test_04_frozen_worker_dropped_at_timeout_then_rejoins(stack):
+    """A worker that stops answering (container paused) is dropped when the barrier times out:
+    the round completes with the other two. Unpaused, it is waited for again."""
     victim = stack.containers("worker")[-1]
-    victim.reload()
-    restarts0 = victim.attrs["RestartCount"]
     before = stack.status()
     original = {w.worker_id for w in before.workers if w.active}
     assert len(original) == WORKERS
-    # A crash, not `docker kill` (the engine treats that as a manual stop and
-    # would not apply the restart policy): SIGKILL the container's process tree.
-    pid = victim.attrs["State"]["Pid"]
-    with stack.timer.part("kill worker: round closes at the barrier timeout with 2"):
+    with stack.timer.part("freeze worker: round closes at the barrier timeout with 2"):
         t0 = time.monotonic()
-        os.kill(pid, signal.SIGKILL)
-        st = stack.wait("a straggler to be dropped",
-                        lambda: (s := stack.status()).stragglers_dropped > before.stragglers_dropped and s,
-                        timeout=BARRIER_TIMEOUT + 60, every=0.2)
-        dropped_after = time.monotonic() - t0
-    timed_out = [r for r in round_log(stack) if r["timed_out"] and r["dropped"] and r["round"] >= before.round]
+        victim.pause()
+        try:
+            st = stack.wait("a straggler to be dropped",
+                            lambda: (s := stack.status()).stragglers_dropped > before.stragglers_dropped and s,
+                            timeout=BARRIER_TIMEOUT + 60, every=0.2)
+            dropped_after = time.monotonic() - t0
+            timed_out = [r for r in round_log(stack) if r["timed_out"] and r["dropped"] and r["round"] >= before.round]
+        finally:
+            victim.unpause()
     assert timed_out, "no round closed by the barrier timeout"
     rec = timed_out[0]
     assert len(rec["dropped"]) == 1 and rec["dropped"][0] in original, rec
     victim_id = rec["dropped"][0]
     survivors = original - {victim_id}
-    pushed = {w["id"] for w in rec["workers"]}
-    assert survivors <= pushed, (survivors, rec)
-    print(f"straggler {victim_id} dropped {dropped_after:.1f} s after the kill (barrier timeout {BARRIER_TIMEOUT} s): "
-          f"round {rec['round']} closed after {rec['duration']:.1f} s with {sorted(pushed)}")
+    assert survivors <= {w["id"] for w in rec["workers"]}, (survivors, rec)
     assert rec["duration"] >= BARRIER_TIMEOUT - 0.5
     assert stack.metrics()["rlps_stragglers_dropped_total"] >= st.stragglers_dropped
-    with stack.timer.part("kill worker: container restarts and its worker pushes again"):
+    print(f"straggler {victim_id} dropped {dropped_after:.1f} s after the freeze (barrier timeout "
+          f"{BARRIER_TIMEOUT} s): round {rec['round']} closed after {rec['duration']:.1f} s with the other two")
+    with stack.timer.part("unfreeze: the worker is waited for again"):
+        def back(last_round):
+            s = stack.status()
+            active = {w.worker_id: w for w in s.workers if w.active}
+            return s if (len(active) == WORKERS and victim_id in active and len(s.last_round) == WORKERS
+                         and active[victim_id].last_pushed_version > last_round) else None
+
+        stack.wait("3 workers at the barrier again", lambda: back(rec["round"]), timeout=120)
+
+
+def test_05_crashed_worker_container_restarts_and_rejoins_as_itself(stack):
+    """SIGKILL a worker's process: the engine restarts the container, and the worker
+    (RLPS_NAME={hostname}) joins again under its own id and pushes."""
+    victim = stack.containers("worker")[0]
+    victim.reload()
+    restarts0 = victim.attrs["RestartCount"]
+    host = victim.attrs["Config"]["Hostname"]
+    before = stack.status()
+    ids = {w.name: w.worker_id for w in before.workers}
+    assert host in ids, (host, ids)
+    # A crash, not `docker kill` (the engine treats that as a manual stop and would
+    # not apply the restart policy): SIGKILL the container's process tree.
+    with stack.timer.part("crash worker: container restarts, rejoins under its name, pushes"):
+        os.kill(victim.attrs["State"]["Pid"], signal.SIGKILL)
+
         def restarted():
             victim.reload()
             return victim.attrs["RestartCount"] > restarts0 and victim.status == "running"
 
         stack.wait("the engine to restart the killed worker", restarted, timeout=60)
         started = victim.attrs["State"]["StartedAt"]
+        v0 = stack.status().version
 
-        def back_to_three():
+        def pushed_again():
             s = stack.status()
-            active = {w.worker_id: w for w in s.workers if w.active}
-            new = [w for i, w in active.items() if i not in survivors]
-            return (s, new) if (len(active) == WORKERS and len(s.last_round) == WORKERS and len(new) == 1
-                                and new[0].last_pushed_version > rec["round"]) else None
+            me = [w for w in s.workers if w.worker_id == ids[host]]
+            return s if me and me[0].active and me[0].last_pushed_version > v0 else None
 
-        st3, new = stack.wait("3 workers at the barrier again", back_to_three, timeout=180)
+        st = stack.wait("the restarted worker to push again", pushed_again, timeout=180)
         logs = victim.logs(since=_parse_ts(started)).decode(errors="replace")
     assert "rollout" in logs, logs
-    print(f"rejoined as {new[0].worker_id} (name {new[0].name!r}), pushed for version {new[0].last_pushed_version}; "
-          f"status version {st3.version}, active {st3.active_workers}, members {len(st3.workers)}")
+    assert len(st.workers) == len(before.workers), "the restarted worker joined as a new member"
+    print(f"{host} rejoined as {ids[host]} and pushed; status version {st.version}, active {st.active_workers}")
 
 
 def _parse_ts(ts: str) -> int:
@@ -336,7 +358,7 @@ def _parse_ts(ts: str) -> int:
     return int(datetime.fromisoformat(ts[:26].rstrip("Z") + "+00:00").timestamp())
 
 
-def test_05_server_restart_resumes_from_checkpoint(stack):
+def test_06_server_restart_resumes_from_checkpoint(stack):
     server = stack.containers("parameter-server")[0]
     before = stack.status()
     assert before.version > 0
