@@ -33,6 +33,8 @@ FORMAT = "rlps-checkpoint-1"
 def encode(core) -> bytes:
     """Serialise the core's model, optimizer and settings (call between rounds)."""
     model = core.model
+    # Inside the closing step the round's counters are not released yet.
+    rounds, env_steps = core.counters_after_step if core._closing else (core.rounds_completed, core.env_steps)
     tensors: dict[str, torch.Tensor] = {f"param/{n}": t.detach().clone() for n, t in model.tensors.items()}
     state = model.optimizer.state_dict()
     for i, entry in state["state"].items():
@@ -46,8 +48,8 @@ def encode(core) -> bytes:
         "param_groups": json.dumps(state["param_groups"]),
         "layout": json.dumps([[s.name, s.dtype, list(s.shape), s.role] for s in model.specs]),
         "settings": json.dumps(dataclasses.asdict(core.settings)),
-        "rounds_completed": str(core.rounds_completed),
-        "env_steps": str(core.env_steps),
+        "rounds_completed": str(rounds),
+        "env_steps": str(env_steps),
     }
     return st_save(tensors, metadata=meta)
 

@@ -150,6 +150,8 @@ class ParameterServerCore:
         self.rounds_completed = 0
         self.stragglers_dropped = 0
         self.env_steps = 0
+        self.counters_after_step = (0, 0)
+        self._released = 0
         self.last_round: list[pb.WorkerWeight] = []
         self.listeners: list[Callable[[RoundRecord], None]] = []
         #: Called in the closing thread after each step; may return a callable
@@ -194,7 +196,7 @@ class ParameterServerCore:
         return pb.JoinResponse(
             worker_id=member.worker_id, worker_index=member.index, settings=self.run_settings(),
             tensors=[s.to_proto() for s in self.model.specs or ()],
-            needs_initial_weights=not self.model.initialized, version=self.model.version)
+            needs_initial_weights=not self.model.initialized, version=self.released)
 
     def leave(self, worker_id: str) -> None:
         member = self._member(worker_id)
@@ -205,8 +207,14 @@ class ParameterServerCore:
         self._close_soon()
 
     # -------------------------------------------------------------------- pulls
-    async def pull(self, min_version: int) -> tuple[int, list[Spec], bytes]:
-        """Wait until a version >= min_version is released; return it."""
+    async def pull(self, min_version: int, worker_id: str = "") -> tuple[int, list[Spec], bytes]:
+        """Wait until a version >= min_version is released; return the latest.
+
+        An unknown (non-empty) worker id is refused: after a server restart the
+        version a worker waits for may never come, so it must join again.
+        """
+        if worker_id:
+            self._member(worker_id)
         await self._changed.wait_for(
             lambda: self.model.initialized and self.model.version >= min_version and not self._closing)
         self.metrics.pull_bytes.inc(len(self.model.snapshot))
@@ -229,13 +237,11 @@ class ParameterServerCore:
             raise errors.StaleVersion("the server holds no weights yet: push INITIAL first", "not_initialized")
         specs = self._check_push_specs(header.tensors)
         version = header.version
+        # A retry while an earlier attempt still streams: that attempt's outcome decides.
+        while (previous := self.arrivals.get(member.worker_id)) is not None and not previous.folded:
+            await asyncio.shield(previous.done)
         if member.last_version == version:
             return self._ack(version, duplicate=True)
-        previous = self.arrivals.get(member.worker_id)
-        if previous is not None and not previous.folded:
-            # A retry while the first attempt still streams: its outcome decides.
-            if await asyncio.shield(previous.done):
-                return self._ack(version, duplicate=True)
         if version != self.model.version or self._closing:
             if not member.active:
                 # A dropped straggler that pushes late is alive: wait for it again.
@@ -265,7 +271,8 @@ class ParameterServerCore:
                 values = await self._receive(specs, data, header.total_bytes)
                 self.sums.fold({s.name: as_float64(values[s.name], s) for s in specs}, arrival.score)
         except BaseException:
-            del self.arrivals[member.worker_id]
+            if self.arrivals.get(member.worker_id) is arrival:
+                del self.arrivals[member.worker_id]
             arrival.done.set_result(False)
             self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
             self._changed.notify()
@@ -277,8 +284,7 @@ class ParameterServerCore:
         arrival.done.set_result(True)
         self._observe_push(arrival)
         self._changed.notify()
-        if self._ready_to_close():
-            await self._close()
+        self._close_soon()
         return self._ack(version)
 
     async def _push_initial(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> pb.PushResponse:
@@ -286,13 +292,16 @@ class ParameterServerCore:
             raise errors.InvalidUpdate("an INITIAL push must carry version 0", "invalid")
         if self.model.initialized:
             return self._ack(self.model.version, duplicate=True)
-        if self.model.specs is None:
-            self._set_layout(self._parse_specs(header.tensors))
-        specs = self._check_push_specs(header.tensors)
+        # Without a layout yet (no Join named tensors) this proposal's specs become it,
+        # but only once the proposal itself is complete and valid.
+        specs = (self._check_push_specs(header.tensors) if self.model.specs is not None
+                 else self._parse_specs(header.tensors))
         async with self._staging_lock:
             if self.model.initialized:  # another proposal won while we waited
                 return self._ack(self.model.version, duplicate=True)
             values = await self._receive(specs, data, header.total_bytes)
+            if self.model.specs is None:
+                self._set_layout(specs)
             self.model.initialize(values)
         self._opened = time.monotonic()
         self.metrics.model_version.set(self.model.version)
@@ -343,6 +352,8 @@ class ParameterServerCore:
         for m in self.members.values():
             if m.index < idx and m.active:
                 other = self.arrivals.get(m.worker_id)
+                if other is None and self._timed_out:
+                    continue  # past the timeout nobody waits for a worker that sent nothing
                 if other is None or not other.folded:
                     return False
         return True
@@ -383,26 +394,42 @@ class ParameterServerCore:
         self._changed.notify()
 
     def _close_soon(self) -> None:
+        """Schedule the close of a ready round; from now on the round takes no new pushes."""
         if self._ready_to_close():
+            self._closing = True
+            self._released = self.model.version
             task = asyncio.ensure_future(self._close())
             self._background.add(task)
             task.add_done_callback(self._background.discard)
 
     async def _close(self) -> None:
-        """Merge, step, release: the last arrival does this and wakes every waiter."""
-        self._closing = True
+        """Merge, step, release, and wake every waiter (scheduled by the last arrival)."""
         if self._timer is not None:
             self._timer.cancel()
+        if self._timed_out:  # quorum is in: whoever sent nothing is a straggler
+            self._drop_stragglers_if_due()
         arrivals = sorted(self.arrivals.values(), key=lambda a: a.member.index)
         scores = [a.score for a in arrivals]
         alpha, beta = self.rule.coefficients(scores, self.h)
         weights = alpha * np.asarray(scores, np.float64) + beta
         merged, statistics = self.sums.merged(alpha, beta), self.sums.statistics()
+        round_steps = sum(a.env_steps for a in arrivals)
+        # What a checkpoint written during the step must record (the counters move at release).
+        self.counters_after_step = (self.rounds_completed + 1, self.env_steps + round_steps)
         t0 = time.monotonic()
-        post = await asyncio.to_thread(self._step, merged, statistics)
+        version = self.model.version
+        post = None
+        try:
+            post = await asyncio.to_thread(self._step, merged, statistics)
+        except Exception:  # never wedge the barrier: release the next version with the weights as they are
+            log.exception("round %d: merge or step failed; releasing version %d without this update",
+                          version, version + 1)
+            self.metrics.rejected.labels("step_failed").inc()
+            self.model.version = version + 1
+            self.model.release()
         now = time.monotonic()
         self.metrics.optimizer_step.observe(now - t0)
-        record = self._record(arrivals, weights, now)
+        record = self._record(arrivals, weights, now, round_steps)
         self.metrics.barrier_wait.observe(now - (self._first_push or now))
         self.metrics.round_duration.observe(now - self._opened)
         self.metrics.rounds.inc()
@@ -417,7 +444,7 @@ class ParameterServerCore:
         self.sums.reset()
         self._timer, self._timed_out, self._dropped, self._first_push = None, False, [], None
         self._opened = now
-        self.rounds_completed += 1
+        self.rounds_completed, self.env_steps = self.counters_after_step
         self._closing = False
         self._update_active_gauge()
         self._changed.notify()
@@ -436,16 +463,14 @@ class ParameterServerCore:
         self.model.release()
         return self.after_step(self) if self.after_step else None
 
-    def _record(self, arrivals: list[Arrival], weights: np.ndarray, now: float) -> RoundRecord:
+    def _record(self, arrivals: list[Arrival], weights: np.ndarray, now: float, round_steps: int) -> RoundRecord:
         self.last_round = [
             pb.WorkerWeight(worker_id=a.member.worker_id, worker_index=a.member.index, weight=float(w),
                             reward=a.update.reward, loss=a.update.loss, num_samples=a.update.num_samples)
             for a, w in zip(arrivals, weights)]
-        round_steps = sum(a.env_steps for a in arrivals)
-        self.env_steps += round_steps
         return RoundRecord(
             round=self.model.version - 1, version=self.model.version, time=now - self._start, wall=time.time(),
-            env_steps=self.env_steps, round_env_steps=round_steps,
+            env_steps=self.counters_after_step[1], round_env_steps=round_steps,
             reward_mean=float(np.mean([a.update.reward for a in arrivals])),
             loss_mean=float(np.mean([a.update.loss for a in arrivals])), aggregator=self.rule.name,
             workers=[{"id": a.member.worker_id, "index": a.member.index, "reward": a.update.reward,
@@ -511,9 +536,14 @@ class ParameterServerCore:
         return member
 
     # ------------------------------------------------------------------ status
+    @property
+    def released(self) -> int:
+        """The latest released version (during a close the step thread may be past it)."""
+        return self._released if self._closing else self.model.version
+
     def status(self) -> pb.StatusResponse:
         return pb.StatusResponse(
-            round=self.model.version, version=self.model.version,
+            round=self.released, version=self.released,
             active_workers=sum(m.active for m in self.members.values()), settings=self.run_settings(),
             workers=[pb.WorkerInfo(worker_id=m.worker_id, worker_index=m.index, name=m.name, active=m.active,
                                    last_pushed_version=m.last_version or 0)

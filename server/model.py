@@ -92,17 +92,25 @@ class Model:
         """
         assert self.optimizer is not None
         with torch.no_grad():
+            # Convert and check everything before touching the model: each push was finite,
+            # but their sum can still overflow the tensor's dtype (float16).
+            update = {s.name: torch.from_numpy(np.asarray(merged[s.name])).to(t.dtype).reshape(s.shape)
+                      for s, t in self.parameters()}
+            incs = {n: torch.from_numpy(np.asarray(v)).to(self.tensors[n].dtype).reshape(self.tensors[n].shape)
+                    for n, v in statistics.items()}
+            bad = [n for n, u in (*update.items(), *incs.items()) if not bool(torch.isfinite(u).all())]
+            if bad:
+                raise FloatingPointError(f"merged update of {', '.join(bad)} is not finite in its dtype")
             if kind == "gradient":
                 for spec, t in self.parameters():
-                    t.grad = torch.from_numpy(np.asarray(merged[spec.name])).to(t.dtype).reshape(spec.shape)
+                    t.grad = update[spec.name]
                 self.optimizer.step()
                 self.optimizer.zero_grad(set_to_none=True)
             else:
                 for spec, t in self.parameters():
-                    t.copy_(torch.from_numpy(np.asarray(merged[spec.name])).to(t.dtype).reshape(spec.shape))
-            for name, inc in statistics.items():
-                t = self.tensors[name]
-                t.add_(torch.from_numpy(np.asarray(inc)).to(t.dtype).reshape(t.shape))
+                    t.copy_(update[spec.name])
+            for name, inc in incs.items():
+                self.tensors[name].add_(inc)
         self.version += 1
 
     def release(self) -> None:

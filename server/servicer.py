@@ -36,7 +36,7 @@ def _handled(method: str, streaming_response: bool = False):
                         yield item
                 except errors.Refused as e:
                     code = e.code
-                    self._reject(e)
+                    self._reject(e, context)
                     await context.abort(e.code, str(e))
                 except asyncio.CancelledError:
                     code = grpc.StatusCode.CANCELLED
@@ -53,7 +53,7 @@ def _handled(method: str, streaming_response: bool = False):
                 return await fn(self, request, context)
             except errors.Refused as e:
                 code = e.code
-                self._reject(e)
+                self._reject(e, context)
                 await context.abort(e.code, str(e))
             except asyncio.CancelledError:
                 code = grpc.StatusCode.CANCELLED
@@ -85,8 +85,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         if not hmac.compare_digest(got.encode(), self._expected):
             raise errors.Unauthenticated("wrong bearer token")
 
-    def _reject(self, e: errors.Refused) -> None:
+    def _reject(self, e: errors.Refused, context=None) -> None:
         self.metrics.rejected.labels(e.reason).inc()
+        if context is not None:  # machine-readable reason for clients: trailing metadata rlps-reason
+            context.set_trailing_metadata((("rlps-reason", e.reason),))
 
     def _count(self, method: str, code: grpc.StatusCode, t0: float) -> None:
         self.metrics.grpc_requests.labels(method, code.name).inc()
@@ -141,7 +143,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
 
     @_handled("PullWeights", streaming_response=True)
     async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
-        version, specs, snapshot = await self.core.pull(request.min_version)
+        version, specs, snapshot = await self.core.pull(request.min_version, request.worker_id)
         yield pb.PullChunk(header=pb.PullHeader(
             version=version, tensors=[s.to_proto() for s in specs], total_bytes=len(snapshot)))
         view = memoryview(snapshot)

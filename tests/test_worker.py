@@ -87,11 +87,11 @@ def test_environment_runs_rounds(make_server, tmp_path, env_id, kwargs, net, agg
     log = tmp_path / "rounds.jsonl"
     s = make_server(workers=2, aggregator=aggregator, seed=3, barrier_timeout=60, round_log=str(log))
     ws = run_workers(s, 2, env_id=env_id, env_kwargs=kwargs, net=net, max_rounds=rounds)
+    final = final_weights(s, rounds)  # a push is acknowledged once folded: wait for the release
     st = s.call(s.core.status)
     assert st.rounds_completed == rounds and st.version == rounds
     assert all(w.rounds == rounds for w in ws)
 
-    final = final_weights(s, rounds)
     env = make_env(env_id, kwargs)
     init = build_policy(net, env.observation_space, env.action_space, 3).state_dict()
     env.close()
@@ -102,7 +102,7 @@ def test_environment_runs_rounds(make_server, tmp_path, env_id, kwargs, net, agg
     assert len(recs) == rounds
     # env steps are reported once per rollout (first push), 0 on the later epoch
     assert [r["round_env_steps"] > 0 for r in recs] == [True, False, True, False]
-    assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws)
+    assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws), [(r["round"], r["env_steps"], [(x["id"], x["env_steps"]) for x in r["workers"]]) for r in recs]
     for r in recs:
         assert all(math.isfinite(x["reward"]) and math.isfinite(x["loss"]) for x in r["workers"])
     # the reward pushed with a rollout is the mean return of its finished episodes
@@ -121,6 +121,7 @@ def test_fedavg_pushes_parameters(make_server, tmp_path):
     s = make_server(workers=2, aggregator="fedavg", seed=1, barrier_timeout=60, round_log=str(log))
     ws = run_workers(s, 2, env_id="LunarLander-v3", env_kwargs={"continuous": True}, max_rounds=2,
                      ppo={"lr": 1e-3})
+    final_weights(s, 2)  # pushes are acknowledged once folded: wait for the last release
     st = s.call(s.core.status)
     assert st.settings.update_kind == 2  # PARAMETERS
     assert st.rounds_completed == 2 and all(w.rounds == 2 for w in ws)
@@ -128,7 +129,7 @@ def test_fedavg_pushes_parameters(make_server, tmp_path):
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     for r in recs:
         assert all(x["samples"] == x["env_steps"] >= 200 for x in r["workers"])
-    assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws)
+    assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws), [(r["round"], r["env_steps"], [(x["id"], x["env_steps"]) for x in r["workers"]]) for r in recs]
 
 
 def test_metrics_endpoint(make_server):

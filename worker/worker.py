@@ -208,6 +208,12 @@ class Worker:
             )
             if info.needs_initial_weights:
                 client.propose_initial(self.layout(policy, norm))
+
+            def rejoined(again) -> None:  # a restarted server without a checkpoint: go on from ours
+                if again.needs_initial_weights:
+                    client.propose_initial(self.layout(policy, norm))
+
+            client.on_rejoin = rejoined
             seed_env(env, env_seed)
             gen = np.random.default_rng(sample_seed)
             fedavg = str(info.settings.update_kind).lower().endswith("parameters")
@@ -296,9 +302,11 @@ class Worker:
 
         try:
             res = self.push(client, w.version, self.with_statistics(update, norm), reward, loss, samples, kind)
-        except StalePushError:
+        except StalePushError as e:
             self.metrics.stale_pushes.inc()
-            w = self.pull(client, w.version + 1)
+            # stale: the round moved on, wait for the next version; from the future or no
+            # weights: the server restarted from an older checkpoint (or none), take the latest.
+            w = self.pull(client, 0 if e.reason in ("future_version", "not_initialized") else w.version + 1)
             self.load(policy, norm, w.tensors)
             return w
         self.accepted(norm, res)

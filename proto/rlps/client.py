@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import random
+import uuid
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator, Mapping, TypeVar
@@ -34,9 +35,11 @@ _KINDS = {v: k for k, v in _KIND_NAMES.items()}
 class RlpsClientError(Exception):
     """A call the server refused; `code` and `details` are the gRPC status."""
 
-    def __init__(self, code: grpc.StatusCode, details: str):
+    def __init__(self, code: grpc.StatusCode, details: str, reason: str = ""):
         super().__init__(f"{code.name}: {details}")
-        self.code, self.details = code, details
+        #: the server's machine-readable reason (trailing metadata rlps-reason), e.g.
+        #: "stale_version", "future_version", "not_initialized", "wrong_shape".
+        self.code, self.details, self.reason = code, details, reason
 
 
 class StalePushError(RlpsClientError):
@@ -91,7 +94,9 @@ class ParameterServerClient:
                  certificate_chain: bytes | None = None, timeout: float = 30.0, push_timeout: float = 600.0,
                  pull_timeout: float = 600.0, retries: int = 8, chunk_bytes: int = DEFAULT_CHUNK_BYTES):
         self.target = target
-        self.name = name
+        # A name makes Join idempotent: a retried Join whose first answer was lost
+        # must not register a second (phantom) worker.
+        self.name = name or f"client-{uuid.uuid4().hex[:12]}"
         token = token if token is not None else os.environ.get("RLPS_TOKEN") or None
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self._tls = (root_certificates, private_key, certificate_chain)
@@ -100,6 +105,9 @@ class ParameterServerClient:
         self.chunk_bytes = chunk_bytes
         self.worker_id: str | None = None
         self.info: JoinInfo | None = None
+        #: Called with the new JoinInfo after an automatic re-join (the server restarted).
+        #: A worker can propose its current weights there when info.needs_initial_weights.
+        self.on_rejoin: Callable[[JoinInfo], None] | None = None
         self._join_specs: list[Spec] = []
         self._channel: grpc.Channel | None = None
         self._stub: pb_grpc.ParameterServerStub | None = None
@@ -135,8 +143,10 @@ class ParameterServerClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _call(self, fn: Callable[[], T], rejoin: bool = True) -> T:
-        """Run one call with retries on UNAVAILABLE and a re-join on an unknown worker."""
+    def _call(self, fn: Callable[[], T], rejoin: bool = True, retry_deadline: bool = False,
+              rejoined_hook: Callable[[], None] | None = None) -> T:
+        """Run one call with retries on UNAVAILABLE (and DEADLINE_EXCEEDED when the call is
+        idempotent) and a re-join on an unknown worker."""
         delay = 0.2
         rejoined = False
         for attempt in range(self.retries + 1):
@@ -144,7 +154,9 @@ class ParameterServerClient:
                 return fn()
             except grpc.RpcError as e:
                 code = e.code()
-                if code == grpc.StatusCode.UNAVAILABLE and attempt < self.retries:
+                retryable = code == grpc.StatusCode.UNAVAILABLE or (
+                    retry_deadline and code == grpc.StatusCode.DEADLINE_EXCEEDED)
+                if retryable and attempt < self.retries:
                     log.info("server unavailable (%s); retry in %.1fs", e.details(), delay)
                     time.sleep(delay * (0.5 + random.random()))
                     delay = min(delay * 2, 5.0)
@@ -153,10 +165,15 @@ class ParameterServerClient:
                     continue
                 if code == grpc.StatusCode.NOT_FOUND and rejoin and not rejoined and self.worker_id:
                     log.info("server does not know %s (restarted?): joining again", self.worker_id)
-                    self._join_once()
+                    info = self._call(self._join_once, rejoin=False)
                     rejoined = True
+                    if rejoined_hook is not None:
+                        rejoined_hook()
+                    if self.on_rejoin is not None:
+                        self.on_rejoin(info)
                     continue
-                raise RlpsClientError(code, e.details()) from None
+                reason = dict(e.trailing_metadata() or ()).get("rlps-reason", "")
+                raise RlpsClientError(code, e.details(), reason) from None
         raise AssertionError("unreachable")
 
     # ----------------------------------------------------------- membership
@@ -190,9 +207,15 @@ class ParameterServerClient:
     def pull(self, min_version: int = 0, timeout: float | None = None) -> Weights:
         """The latest released weights, once their version is >= min_version (waits at the barrier)."""
         deadline = timeout if timeout is not None else self.pull_timeout
+        want = [min_version]
+
+        def after_rejoin() -> None:
+            # A restarted server may have resumed from an older checkpoint: the version
+            # waited for may never come, so take the latest.
+            want[0] = 0
 
         def once() -> Weights:
-            stream = self._pull(pb.PullRequest(worker_id=self.worker_id or "", min_version=min_version),
+            stream = self._pull(pb.PullRequest(worker_id=self.worker_id or "", min_version=want[0]),
                                 timeout=deadline, metadata=self._metadata)
             header: pb.PullHeader | None = None
             buf = bytearray()
@@ -212,7 +235,7 @@ class ParameterServerClient:
             specs = [Spec.from_proto(t) for t in header.tensors]
             return Weights(header.version, split(specs, buf))
 
-        return self._call(once)
+        return self._call(once, rejoined_hook=after_rejoin)
 
     def push(self, version: int, tensors: Mapping[str, object], *, reward: float = 0.0, loss: float = 0.0,
              num_samples: int = 0, kind: str = "gradient", env_steps: int = 0) -> PushResult:
@@ -236,10 +259,10 @@ class ParameterServerClient:
             return PushResult(r.round, r.next_version, r.duplicate)
 
         try:
-            return self._call(once)
+            return self._call(once, retry_deadline=True)  # the server deduplicates: retries are safe
         except RlpsClientError as e:
             if e.code == grpc.StatusCode.FAILED_PRECONDITION:
-                raise StalePushError(e.code, e.details) from None
+                raise StalePushError(e.code, e.details, e.reason) from None
             raise
 
     def propose_initial(self, tensors: Mapping[str, object]) -> bool:
