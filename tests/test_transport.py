@@ -216,3 +216,50 @@ def test_fast_chunk_codec_is_wire_compatible(make_server):
         msgs = list(pb_grpc.ParameterServerStub(ch).PullWeights(pb.PullRequest(min_version=0), timeout=10))
     assert msgs[0].header.total_bytes == init["t0"].nbytes
     assert b"".join(m.data for m in msgs[1:]) == init["t0"].tobytes()
+
+
+def test_client_recovers_when_the_server_resumes_from_an_older_checkpoint(tmp_path):
+    """Server restarted from a checkpoint behind the live version: the client re-joins, its
+    push is refused as from the future (reason in the status), and a pull takes the latest."""
+    import socket
+
+    from rlps.client import StalePushError
+    from rlps.server.app import ServerConfig, ServerHandle
+    from rlps.server.core import Settings
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+
+    def server(resume: bool) -> ServerHandle:
+        return ServerHandle(ServerConfig(Settings(barrier_size=1, aggregator="sum"), host="127.0.0.1", port=port,
+                                         checkpoint_dir=str(tmp_path), checkpoint_interval=2, resume=resume)).start()
+
+    init = model()
+    a = server(False)
+    c = ParameterServerClient(a.address, name="w", timeout=10, pull_timeout=10, retries=6)
+    c.join(init)
+    c.propose_initial(init)
+    for v in range(3):
+        c.push(v, init, reward=0, loss=1)
+        c.pull(v + 1)
+    a.server.checkpointer = None  # crash-like stop: no final checkpoint, the latest on disk is version 2
+    a.stop()
+    b = server(True)
+    try:
+        assert b.call(lambda: b.core.version) == 2
+        # Push path: re-joined on NOT_FOUND, then refused with a machine-readable reason.
+        with pytest.raises(StalePushError) as e:
+            c.push(3, init, reward=0, loss=1)
+        assert e.value.reason == "future_version"
+        assert c.pull(0).version == 2  # what rlps worker does on that reason
+    finally:
+        b.server.checkpointer = None
+        b.stop()
+    d = server(True)
+    try:
+        # Pull path: waiting for a version the resumed server will never reach; the pull
+        # is refused as an unknown worker, re-joins and takes the latest.
+        assert c.pull(5).version == 2
+    finally:
+        d.stop()
