@@ -170,6 +170,54 @@ def barrier_overhead(workers: int = 8, rounds: int = 200, params: int = 9_000) -
         server.close()
 
 
+def _barrier_proc(address: str, name: str, rounds: int, params: int, value: float, ready, out) -> None:
+    """One worker process: push, pull the next version, record (push start, pull done) per round."""
+    init = {"w": np.zeros(params, np.float32)}
+    grad = {"w": np.full(params, value, np.float32)}
+    c = ParameterServerClient(address, name=name)
+    c.join(init)
+    ready.wait()
+    c.pull(0)
+    marks = []
+    for v in range(rounds):
+        t0 = time.monotonic()  # CLOCK_MONOTONIC: comparable across processes
+        c.push(v, grad, reward=value, loss=value)
+        c.pull(v + 1)
+        marks.append((t0, time.monotonic()))
+    out.put((name, marks))
+
+
+def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int = 9_000) -> tuple[float, float]:
+    """Like barrier_overhead, with each worker in its own process (as in a real cluster):
+    per round, max(pull done) - max(push start)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    server = Server(workers=workers, aggregator="l-weighted", optimizer="adam")
+    try:
+        ready, out = ctx.Event(), ctx.Queue()
+        procs = [ctx.Process(target=_barrier_proc, args=(server.address, f"p{i}", rounds, params, i + 1.0, ready, out))
+                 for i in range(workers)]
+        for p in procs:
+            p.start()
+        init = {"w": np.zeros(params, np.float32)}
+        boot = ParameterServerClient(server.address, name="boot")
+        deadline = time.monotonic() + 120
+        while len(boot.status().workers) < workers and time.monotonic() < deadline:
+            time.sleep(0.05)  # harness only: wait for the processes to start
+        boot.join(init)
+        boot.propose_initial(init)
+        boot.leave()
+        ready.set()
+        marks = [out.get(timeout=600)[1] for _ in procs]
+        for p in procs:
+            p.join(30)
+        per_round = sorted((max(m[v][1] for m in marks) - max(m[v][0] for m in marks)) * 1000 for v in range(rounds))
+        return statistics.median(per_round), per_round[int(0.99 * (len(per_round) - 1))]
+    finally:
+        server.close()
+
+
 def peak_memory(workers: int, size_mb: int = 40) -> float:
     n = size_mb * MB // 4
     init = {"w": np.zeros(n, np.float32)}
@@ -197,8 +245,10 @@ def main() -> None:
         push, pull = throughput(size, a.reps)
         print(f"{size:>6}MB {tcp:>9.2f} {push:>7.2f} {pull:>7.2f} {push / tcp:>8.0%} {pull / tcp:>8.0%}", flush=True)
     med, p99 = barrier_overhead(rounds=30 if a.quick else 200)
-    print(f"\n== barrier overhead, 8 workers, 9k parameters: median {med:.2f} ms, p99 {p99:.2f} ms "
-          "(last push starts -> all 8 hold the new weights)")
+    print(f"\n== barrier overhead, 8 workers, 9k parameters (last push starts -> all 8 hold the new weights)")
+    print(f"  8 client threads in one process: median {med:.2f} ms, p99 {p99:.2f} ms")
+    med, p99 = barrier_overhead_processes(rounds=30 if a.quick else 200)
+    print(f"  8 worker processes:               median {med:.2f} ms, p99 {p99:.2f} ms")
     print("\n== server peak memory (VmHWM), 40 MB model, one round")
     base = None
     for k in (2, 8, 32):
