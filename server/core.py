@@ -46,6 +46,9 @@ from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
 log = logging.getLogger("rlps.server")
 
 _KINDS = {"gradient": pb.GRADIENT, "parameters": pb.PARAMETERS}
+#: Models below this size are merged and stepped on the event loop (well under a
+#: millisecond); larger ones in a thread so that health checks and metrics stay responsive.
+_INLINE_STEP_BYTES = 1 << 20
 
 
 @dataclass
@@ -420,7 +423,10 @@ class ParameterServerCore:
         version = self.model.version
         post = None
         try:
-            post = await asyncio.to_thread(self._step, merged, statistics)
+            if self.model.nbytes < _INLINE_STEP_BYTES:  # a thread hop costs more than a small step
+                post = self._step(merged, statistics)
+            else:
+                post = await asyncio.to_thread(self._step, merged, statistics)
         except Exception:  # never wedge the barrier: release the next version with the weights as they are
             log.exception("round %d: merge or step failed; releasing version %d without this update",
                           version, version + 1)
