@@ -162,6 +162,13 @@ def stop_pids(pids: Sequence[int], grace: float = 10.0) -> None:
         pids = alive
 
 
+def _outcome_text(o: "Outcome") -> str:
+    """`key (seconds, CPU, rounds) rc: detail` of a finished run, for either progress view."""
+    extra = f" rc={o.rc}" if o.rc not in (None, 0) else ""
+    cpu = f", {o.cpu_seconds:.0f} s CPU" if o.cpu_seconds is not None else ""
+    return f"{o.key} ({o.seconds:.0f} s{cpu}, {o.rounds} rounds){extra}" + (f": {o.detail}" if o.detail else "")
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -362,12 +369,7 @@ class View:
     def finished(self, a: _Active | None, o: Outcome) -> None:
         if o.state == "done":
             self.done += 1
-        extra = f" rc={o.rc}" if o.rc not in (None, 0) else ""
-        cpu = f", {o.cpu_seconds:.0f} s CPU" if o.cpu_seconds is not None else ""
-        self.message(
-            f"[{self.done}/{self.total}] {o.state} {o.key} ({o.seconds:.0f} s{cpu}, {o.rounds} rounds){extra}"
-            + (f": {o.detail}" if o.detail else "")
-        )
+        self.message(f"[{self.done}/{self.total}] {o.state} {_outcome_text(o)}")
 
     def refresh(self) -> None:
         pass
@@ -435,12 +437,7 @@ class RichView(View):
             self.progress.update(self.grid_task, completed=self.done)
         if o.state != "done" or a is not None:
             style = {"done": "green", "skipped": "dim"}.get(o.state, "red")
-            extra = f" rc={o.rc}" if o.rc not in (None, 0) else ""
-            cpu = f", {o.cpu_seconds:.0f} s CPU" if o.cpu_seconds is not None else ""
-            self.message(
-                f"[{style}]{o.state}[/{style}] {o.key} ({o.seconds:.0f} s{cpu}, {o.rounds} rounds){extra}"
-                + (f": {o.detail}" if o.detail else "")
-            )
+            self.message(f"[{style}]{o.state}[/{style}] {_outcome_text(o)}")
 
     def refresh(self) -> None:
         self.progress.refresh()
