@@ -20,8 +20,10 @@ The synchronous round (one per version):
     `barrier_timeout` has passed since the round's first push and at least
     `min_workers` pushes are in: the active workers that did not push are
     dropped (not waited for again until they push or join again).
-  * The last arrival merges (rule), steps the optimizer, releases v + 1 and
-    wakes every waiting pull.
+  * The last arrival freezes the round and schedules its close as a task of its
+    own (so a cancelled handler cannot interrupt it): merge (rule), optimizer
+    step, release of v + 1, and every waiting pull wakes. Pushes are
+    acknowledged once folded, not when the round closes.
 """
 
 from __future__ import annotations
