@@ -162,7 +162,7 @@ def test_stale_push_pulls_the_latest_and_goes_on(make_server):
     # w1's rollouts take far longer than the barrier timeout: rounds close without it,
     # its pushes are refused as stale and it carries on from the latest weights.
     s = make_server(workers=2, min_workers=1, aggregator="avg", barrier_timeout=0.3)
-    slow_cfg = PPOConfig(**{**FAST, "min_steps": 30000})  # ~1 s of CartPole: several barrier timeouts
+    slow_cfg = PPOConfig(**{**FAST, "min_steps": 100000})  # ~2.5 s of CartPole: many barrier timeouts
     fast_cfg = PPOConfig(**FAST)
     ws = [Worker(WorkerConfig(server=s.address, name=n, ppo=c, quiet=True, max_rounds=r, pull_timeout=60))
           for n, c, r in (("w0", fast_cfg, 20), ("w1", slow_cfg, 3))]

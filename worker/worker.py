@@ -168,10 +168,17 @@ class Worker:
         torch.set_num_threads(max(1, cfg.torch_threads))
         stop = {"flag": False}
 
+        holder: dict[str, Any] = {}
+
         def handler(signum: int, frame: Any) -> None:
+            # Never raise inside gRPC's wait (it can leave the channel hung): cancel the
+            # call in flight instead; the loop sees the flag and leaves.
             if not stop["flag"]:
                 stop["flag"] = True
-                raise Stop()
+                if "client" in holder:
+                    holder["client"].cancel()
+                else:
+                    raise Stop()
 
         if cfg.metrics_port:
             self.metrics.serve(cfg.metrics_port)
@@ -190,6 +197,7 @@ class Worker:
             push_timeout=cfg.push_timeout,
             pull_timeout=cfg.pull_timeout,
         )
+        holder["client"] = client
         old = {}
         if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
             old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
@@ -221,8 +229,10 @@ class Worker:
         except Stop:
             self.log("signal received: leaving the run")
         except RlpsClientError as e:
-            print(f"rlps worker: {e}", file=sys.stderr, flush=True)
-            return 1
+            if not stop["flag"]:
+                print(f"rlps worker: {e}", file=sys.stderr, flush=True)
+                return 1
+            self.log("signal received: leaving the run")
         finally:
             try:
                 client.retries = min(client.retries, 1)  # a gone server must not delay the exit

@@ -108,6 +108,8 @@ class ParameterServerClient:
         #: Called with the new JoinInfo after an automatic re-join (the server restarted).
         #: A worker can propose its current weights there when info.needs_initial_weights.
         self.on_rejoin: Callable[[JoinInfo], None] | None = None
+        self._inflight: set = set()
+        self._cancelled = False
         self._join_specs: list[Spec] = []
         self._channel: grpc.Channel | None = None
         self._stub: pb_grpc.ParameterServerStub | None = None
@@ -132,6 +134,16 @@ class ParameterServerClient:
             "/rlps.v1.ParameterServer/PullWeights", request_serializer=pb.PullRequest.SerializeToString,
             response_deserializer=chunk_decoder(pb.PullChunk))
 
+    def cancel(self) -> None:
+        """Cancel the calls in flight and refuse new ones (leave() still works).
+
+        Safe to call from a signal handler: a blocked pull or push returns at once
+        with CANCELLED instead of the handler raising inside gRPC's wait.
+        """
+        self._cancelled = True
+        for call in list(self._inflight):
+            call.cancel()
+
     def close(self) -> None:
         if self._channel is not None:
             self._channel.close()
@@ -150,6 +162,8 @@ class ParameterServerClient:
         delay = 0.2
         rejoined = False
         for attempt in range(self.retries + 1):
+            if self._cancelled and fn.__name__ != "_leave_once":
+                raise RlpsClientError(grpc.StatusCode.CANCELLED, "the client was cancelled")
             try:
                 return fn()
             except grpc.RpcError as e:
@@ -196,8 +210,10 @@ class ParameterServerClient:
 
     def leave(self) -> None:
         if self.worker_id:
-            self._call(lambda: self._stub.Leave(pb.LeaveRequest(worker_id=self.worker_id),
-                                                timeout=self.timeout, metadata=self._metadata), rejoin=False)
+            self._call(self._leave_once, rejoin=False)
+
+    def _leave_once(self) -> None:
+        self._stub.Leave(pb.LeaveRequest(worker_id=self.worker_id), timeout=self.timeout, metadata=self._metadata)
 
     def status(self) -> pb.StatusResponse:
         return self._call(lambda: self._stub.GetStatus(pb.StatusRequest(), timeout=self.timeout,
@@ -220,15 +236,19 @@ class ParameterServerClient:
             header: pb.PullHeader | None = None
             buf = bytearray()
             pos = 0
-            for msg in stream:
-                data = chunk_data(msg)
-                if data is None:
-                    header = msg.header
-                    buf = bytearray(header.total_bytes)
-                else:
-                    n = len(data)
-                    buf[pos:pos + n] = data
-                    pos += n
+            self._inflight.add(stream)
+            try:
+                for msg in stream:
+                    data = chunk_data(msg)
+                    if data is None:
+                        header = msg.header
+                        buf = bytearray(header.total_bytes)
+                    else:
+                        n = len(data)
+                        buf[pos:pos + n] = data
+                        pos += n
+            finally:
+                self._inflight.discard(stream)
             if header is None or pos != header.total_bytes:
                 raise RlpsClientError(grpc.StatusCode.DATA_LOSS,
                                       f"pull ended after {pos} bytes of {header.total_bytes if header else '?'}")
@@ -255,7 +275,14 @@ class ParameterServerClient:
                 yield pb.PushChunk(header=header)
                 yield from iter_chunks(views, self.chunk_bytes)  # encode_chunk frames them as data chunks
 
-            r = self._push(messages(), timeout=self.push_timeout, metadata=self._metadata)
+            fut = self._push.future(messages(), timeout=self.push_timeout, metadata=self._metadata)
+            self._inflight.add(fut)
+            try:
+                r = fut.result()
+            except grpc.FutureCancelledError:
+                raise RlpsClientError(grpc.StatusCode.CANCELLED, "the push was cancelled") from None
+            finally:
+                self._inflight.discard(fut)
             return PushResult(r.round, r.next_version, r.duplicate)
 
         try:
