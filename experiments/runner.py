@@ -41,6 +41,8 @@ import signal
 import subprocess
 import sys
 import time
+
+from rlps.cliutil import pid_alive
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any, Iterator, Sequence
@@ -155,7 +157,7 @@ def stop_pids(pids: Sequence[int], grace: float = 10.0) -> None:
             return
         deadline = time.monotonic() + grace
         while time.monotonic() < deadline:
-            alive = [p for p in alive if _pid_alive(p)]
+            alive = [p for p in alive if pid_alive(p)]
             if not alive:
                 return
             time.sleep(0.1)
@@ -167,21 +169,6 @@ def _outcome_text(o: "Outcome") -> str:
     extra = f" rc={o.rc}" if o.rc not in (None, 0) else ""
     cpu = f", {o.cpu_seconds:.0f} s CPU" if o.cpu_seconds is not None else ""
     return f"{o.key} ({o.seconds:.0f} s{cpu}, {o.rounds} rounds){extra}" + (f": {o.detail}" if o.detail else "")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    # a zombie is dead for our purpose
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        return state != "Z"
-    except (OSError, IndexError):
-        return True
 
 
 def stop_group(proc: subprocess.Popen, run_dir: Path | None = None, grace: float = 20.0) -> None:

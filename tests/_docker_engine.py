@@ -28,6 +28,7 @@ import tempfile
 import time
 import tomllib
 from pathlib import Path
+from rlps.cliutil import pid_alive
 
 REPO = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("RLPS_DOCKER_CACHE", "/var/cache/rlps-docker"))
@@ -116,13 +117,6 @@ def ensure_debian_tools(tools=DEBIAN_TOOLS) -> None:
 
 # --------------------------------------------------------------------------- dockerd
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
     return True
 
 
@@ -140,7 +134,7 @@ def _our_dockerd_pid() -> int | None:
     except (OSError, ValueError):
         return None
     cmd = _cmdline(pid)
-    if _pid_alive(pid) and cmd and "dockerd" in cmd[0] and f"--pidfile={PIDFILE}" in cmd:
+    if pid_alive(pid) and cmd and "dockerd" in cmd[0] and f"--pidfile={PIDFILE}" in cmd:
         return pid
     return None
 
@@ -214,13 +208,13 @@ class Dockerd:
         except ProcessLookupError:
             return
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and _pid_alive(pid):
+        while time.monotonic() < deadline and pid_alive(pid):
             try:  # reap it if it is our child
                 os.waitpid(pid, os.WNOHANG)
             except ChildProcessError:
                 pass
             time.sleep(0.2)
-        if _pid_alive(pid):
+        if pid_alive(pid):
             log(f"dockerd {pid} ignored SIGTERM for {timeout} s: SIGKILL")
             try:
                 os.kill(pid, signal.SIGKILL)

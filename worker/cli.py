@@ -17,6 +17,7 @@ from collections.abc import Container
 from dataclasses import fields
 from typing import Any
 
+from rlps.cliutil import env_default
 from rlps.worker.nets import NET_SIZES
 from rlps.worker.ppo import PPOConfig
 from rlps.worker.worker import Worker, WorkerConfig
@@ -46,13 +47,9 @@ def env_var(flag: str) -> str:
     return "RLPS_" + flag.lstrip("-").replace("-", "_").upper()
 
 
-def _env_default(flag: str, default: Any, kind: type) -> Any:
-    raw = os.environ.get(env_var(flag))
-    if raw is None or raw == "":
-        return default
-    if kind is bool:
-        return raw.strip().lower() in ("1", "true", "yes", "on")
-    return kind(raw)
+def _env_default(flag: str, default: Any) -> Any:
+    """The flag's default, or RLPS_<FLAG> from the environment (argparse converts it)."""
+    return env_default(flag.lstrip("-").replace("-", "_"), default)
 
 
 def _add(parser: argparse.ArgumentParser, exclude: Container[str], flag: str, kind: type, default: Any, help: str, **kw: Any) -> None:
@@ -62,11 +59,11 @@ def _add(parser: argparse.ArgumentParser, exclude: Container[str], flag: str, ki
     env = env_var(flag)
     if kind is bool:
         parser.add_argument(
-            flag, dest=dest, action=argparse.BooleanOptionalAction, default=_env_default(flag, default, bool),
+            flag, dest=dest, action=argparse.BooleanOptionalAction, default=_env_default(flag, default),
             help=f"{help} (default %(default)s; env {env})",
         )
         return
-    value = _env_default(flag, default, kind)
+    value = _env_default(flag, default)
     parser.add_argument(flag, dest=dest, type=kind, default=value, help=f"{help} (default %(default)r; env {env})", **kw)
 
 
