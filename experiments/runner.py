@@ -42,10 +42,11 @@ import subprocess
 import sys
 import time
 
-from rlps.cliutil import pid_alive
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any, Iterator, Sequence
+
+from rlps.cliutil import pid_alive
 
 from . import grid as gridmod
 from .grid import EnvSpec, Grid, RunSpec
