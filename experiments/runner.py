@@ -41,7 +41,6 @@ import signal
 import subprocess
 import sys
 import time
-
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any, Iterator, Sequence
