@@ -36,12 +36,13 @@ from typing import AsyncIterator, Callable, Sequence
 
 import numpy as np
 
+from rlps import shm
 from rlps.server import errors
 from rlps.server.metrics import ServerMetrics
-from rlps.server.model import Model, as_float64
+from rlps.server.model import Model, as_numeric as _numeric
+from rlps.server.released import Released
 from rlps.server.rules import Update, make_rule
-from rlps.server.signal import Signal
-from rlps.server.sums import RoundSums
+from rlps.server.sums import RoundSums, all_finite
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
 
@@ -67,6 +68,10 @@ class Settings:
     seed: int = 0
     header_timeout: float = 30.0
     mode: str = "sync"
+    #: Offer the same-host shared-memory path to workers whose Join probe succeeds.
+    shm: bool = True
+    #: Bytes of staging buffers for pushes streaming at once (at least two buffers).
+    staging_bytes: int = 64 << 20
 
     def __post_init__(self) -> None:
         if self.barrier_size < 1:
@@ -93,6 +98,9 @@ class Member:
     name: str
     active: bool = True
     last_version: int | None = None  # last version whose push was accepted
+    #: Same-host shared memory was negotiated at Join; the segments it pushes from.
+    shm: bool = False
+    segments: shm.Attached = field(default_factory=lambda: shm.Attached(limit=2))
 
 
 @dataclass
@@ -106,6 +114,11 @@ class Arrival:
     done: asyncio.Future
     folded: bool = False
     lag: float = 0.0
+    #: Set when this push may fold (every lower active worker is in).
+    turn: asyncio.Event = field(default_factory=asyncio.Event)
+    #: Resolved when a staging buffer is granted to a waiting push.
+    stage: asyncio.Future | None = None
+    staged: bool = False
 
 
 @dataclass
@@ -136,15 +149,21 @@ class ParameterServerCore:
         self.rule = make_rule(settings.aggregator)
         self.h = settings.effective_h
         self.kind = self.rule.update_kind
-        self.model = Model(settings.optimizer, settings.lr)
+        self.shm = settings.shm and shm.available()
+        if self.shm:
+            shm.sweep()
+        self.model = Model(settings.optimizer, settings.lr, use_shm=self.shm)
         self.metrics = metrics or ServerMetrics()
         self.members: dict[str, Member] = {}
         self._names: dict[str, Member] = {}
         self.arrivals: dict[str, Arrival] = {}
         self.sums: RoundSums | None = None
-        self._staging = bytearray()
-        self._staging_lock = asyncio.Lock()
-        self._changed = Signal()
+        self._staging_free: list[bytearray] = []
+        self._staging_used = 0
+        self._staging_limit = 2
+        self._staging_waiters: dict[str, Arrival] = {}
+        self._initial_lock = asyncio.Lock()
+        self._release_event = asyncio.Event()
         self._timer: asyncio.TimerHandle | None = None
         self._timed_out = False
         self._closing = False
@@ -177,7 +196,8 @@ class ParameterServerCore:
         return self.model.version
 
     # --------------------------------------------------------------- membership
-    def join(self, name: str, tensors: Sequence[pb.TensorSpec]) -> pb.JoinResponse:
+    def join(self, name: str, tensors: Sequence[pb.TensorSpec], shm_probe: pb.ShmRef | None = None,
+             shm_token: bytes = b"") -> pb.JoinResponse:
         specs = self._parse_specs(tensors) if tensors else []
         if specs:
             if self.model.specs is None:
@@ -195,24 +215,28 @@ class ParameterServerCore:
             self.members[wid] = member
             self._names[member.name] = member
         member.active = True
+        member.shm = bool(self.shm and shm_probe is not None and shm_probe.name
+                          and shm.check_probe(shm_probe.name, shm_token))
+        member.segments.close()
         self._update_active_gauge()
-        self._changed.notify()
-        log.info("join %s (index %d)", member.worker_id, member.index)
+        self._wake_turns()
+        log.info("join %s (index %d%s)", member.worker_id, member.index, ", shared memory" if member.shm else "")
         return pb.JoinResponse(
             worker_id=member.worker_id, worker_index=member.index, settings=self.run_settings(),
             tensors=[s.to_proto() for s in self.model.specs or ()],
-            needs_initial_weights=not self.model.initialized, version=self.released)
+            needs_initial_weights=not self.model.initialized, version=self.released, shm=member.shm)
 
     def leave(self, worker_id: str) -> None:
         member = self._member(worker_id)
         member.active = False
         log.info("leave %s", worker_id)
+        member.segments.close()
         self._update_active_gauge()
-        self._changed.notify()
+        self._wake_turns()
         self._close_soon()
 
     # -------------------------------------------------------------------- pulls
-    async def pull(self, min_version: int, worker_id: str = "") -> tuple[int, list[Spec], bytes]:
+    async def released_version(self, min_version: int, worker_id: str = "") -> Released:
         """Wait until a version >= min_version is released; return the latest.
 
         An unknown (non-empty) worker id is refused: after a server restart the
@@ -220,10 +244,20 @@ class ParameterServerCore:
         """
         if worker_id:
             self._member(worker_id)
-        await self._changed.wait_for(
-            lambda: self.model.initialized and self.model.version >= min_version and not self._closing)
-        self.metrics.pull_bytes.inc(len(self.model.snapshot))
-        return self.model.version, list(self.model.specs or ()), self.model.snapshot
+        while not (self.model.initialized and self.model.version >= min_version and not self._closing):
+            await self._release_event.wait()
+        released = self.model.released
+        self.metrics.pull_bytes.inc(len(released.view))
+        return released
+
+    async def pull(self, min_version: int, worker_id: str = "") -> tuple[int, list[Spec], memoryview]:
+        """released_version as (version, specs, bytes) for callers that read at once."""
+        r = await self.released_version(min_version, worker_id)
+        return r.version, r.specs, r.view
+
+    def _announce_release(self) -> None:
+        event, self._release_event = self._release_event, asyncio.Event()
+        event.set()
 
     # -------------------------------------------------------------------- pushes
     async def push(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> pb.PushResponse:
@@ -259,6 +293,7 @@ class ParameterServerCore:
             raise errors.StaleVersion(
                 f"stale push: version {version} is closed, the open round is "
                 f"{self.model.version + (1 if self._closing else 0)}; pull the latest weights")
+        segment = self._push_segment(member, header, specs) if header.HasField("shm") else None
         update = Update(header.reward, header.loss, header.num_samples)
         arrival = Arrival(member, update, self.rule.score(update), header.env_steps,
                           asyncio.get_running_loop().create_future())
@@ -270,25 +305,35 @@ class ParameterServerCore:
             self._timer = asyncio.get_running_loop().call_later(
                 self.settings.barrier_timeout, self._on_timeout, version)
         self._drop_stragglers_if_due()
+        self._wake_turns()
+        buffer = None
         try:
-            await self._changed.wait_for(lambda: self._my_turn(arrival))
-            async with self._staging_lock:
-                values = await self._receive(specs, data, header.total_bytes)
-                self.sums.fold({s.name: as_float64(values[s.name], s) for s in specs}, arrival.score)
+            if segment is not None:
+                values = split(specs, segment)
+                await self._expect_no_data(data)
+                await self._wait(arrival.turn)
+                await self._offload(self._validate_and_fold, specs, values, arrival.score)
+            else:
+                buffer = await self._stage(arrival)
+                values = await self._receive(specs, data, header.total_bytes, buffer)
+                await self._wait(arrival.turn)
+                await self._offload(self._fold, specs, values, arrival.score)
         except BaseException:
             if self.arrivals.get(member.worker_id) is arrival:
                 del self.arrivals[member.worker_id]
             arrival.done.set_result(False)
             self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
-            self._changed.notify()
+            self._unstage(arrival, buffer)
+            self._wake_turns()
             self._close_soon()
             raise
         arrival.folded = True
         arrival.lag = time.monotonic() - self._first_push
         member.last_version = version
         arrival.done.set_result(True)
+        self._unstage(arrival, buffer)
         self._observe_push(arrival)
-        self._changed.notify()
+        self._wake_turns()
         self._close_soon()
         return self._ack(version)
 
@@ -301,32 +346,38 @@ class ParameterServerCore:
         # but only once the proposal itself is complete and valid.
         specs = (self._check_push_specs(header.tensors) if self.model.specs is not None
                  else self._parse_specs(header.tensors))
-        async with self._staging_lock:
+        async with self._initial_lock:
             if self.model.initialized:  # another proposal won while we waited
                 return self._ack(self.model.version, duplicate=True)
-            values = await self._receive(specs, data, header.total_bytes)
+            if header.HasField("shm"):
+                values = split(specs, self._push_segment(self._member(header.worker_id), header, specs))
+                await self._expect_no_data(data)
+                self._validate(specs, values)
+                self.metrics.push_bytes.inc(sum(s.nbytes for s in specs))
+            else:
+                buffer = bytearray(sum(s.nbytes for s in specs))
+                values = await self._receive(specs, data, header.total_bytes, buffer)
             if self.model.specs is None:
                 self._set_layout(specs)
             self.model.initialize(values)
         self._opened = time.monotonic()
         self.metrics.model_version.set(self.model.version)
-        self._changed.notify()
+        self._announce_release()
         log.info("initial weights from %s: %d tensors, %d bytes", header.worker_id, len(specs), self.model.nbytes)
         return self._ack(0)
 
     def _ack(self, version: int, duplicate: bool = False) -> pb.PushResponse:
         return pb.PushResponse(round=version, next_version=version + 1, duplicate=duplicate)
 
-    async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes],
-                       declared: int = 0) -> dict[str, np.ndarray]:
-        """Stream a payload into the staging buffer and validate it; nothing is folded yet."""
+    # ------------------------------------------------------------- data path
+    async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes], declared: int,
+                       buffer: bytearray) -> dict[str, np.ndarray]:
+        """Stream a payload into a staging buffer and validate it; nothing is folded yet."""
         total = sum(s.nbytes for s in specs)
         if declared and declared != total:
             raise errors.InvalidUpdate(
                 f"total_bytes {declared} does not match the tensors' shapes ({total} bytes)", "wrong_length")
-        if len(self._staging) < total:
-            self._staging = bytearray(total)
-        view = memoryview(self._staging)
+        view = memoryview(buffer)
         pos = 0
         async for chunk in data:
             n = len(chunk)
@@ -344,24 +395,122 @@ class ParameterServerCore:
                 raise errors.StreamCut(f"stream cut off mid-push after {pos} of {total} bytes; nothing was counted")
             raise errors.InvalidUpdate(f"stream ended after {pos} of {total} bytes", "wrong_length")
         values = split(specs, view[:total])
-        for s in specs:
-            if not np.isfinite(as_float64(values[s.name], s)).all():
-                raise errors.InvalidUpdate(f"tensor {s.name!r} has non-finite values", "non_finite")
+        await self._offload(self._validate, specs, values)
         self.metrics.push_bytes.inc(total)
         return values
 
+    @staticmethod
+    def _validate(specs: list[Spec], values: dict[str, np.ndarray]) -> None:
+        for s in specs:
+            if not all_finite(_numeric(values[s.name], s)):
+                raise errors.InvalidUpdate(f"tensor {s.name!r} has non-finite values", "non_finite")
+
+    def _fold(self, specs: list[Spec], values: dict[str, np.ndarray], score: float) -> None:
+        self.sums.fold({s.name: _numeric(values[s.name], s) for s in specs}, score)
+
+    def _validate_and_fold(self, specs: list[Spec], values: dict[str, np.ndarray], score: float) -> None:
+        self._validate(specs, values)
+        self._fold(specs, values, score)
+        self.metrics.push_bytes.inc(sum(s.nbytes for s in specs))
+
+    async def _offload(self, fn, *args):
+        """Run numeric work inline for small models (a thread hop costs more), else in a thread."""
+        if self.model.nbytes < _INLINE_STEP_BYTES:
+            return fn(*args)
+        return await asyncio.to_thread(fn, *args)
+
+    async def _expect_no_data(self, data: AsyncIterator[bytes]) -> None:
+        async for _ in data:
+            raise errors.InvalidUpdate("a push that names a shared-memory segment carries no data chunks",
+                                       "invalid")
+
+    def _push_segment(self, member: Member, header: pb.PushHeader, specs: list[Spec]) -> memoryview:
+        """The bytes of a same-host push, read in place from the worker's segment."""
+        ref = header.shm
+        total = sum(s.nbytes for s in specs)
+        if not member.shm:
+            raise errors.InvalidUpdate("this worker's Join did not negotiate shared memory", "shm_not_negotiated")
+        if ref.length != total or (header.total_bytes and header.total_bytes != total):
+            raise errors.InvalidUpdate(
+                f"shared-memory push of {ref.length} bytes; the tensors' shapes need {total}", "wrong_length")
+        try:
+            return member.segments.get(ref.name).view(ref.offset, ref.length)
+        except shm.ShmError as e:
+            raise errors.StaleVersion(f"shared-memory segment unusable: {e}", "shm_unavailable") from None
+
+    # ------------------------------------------------------------- staging
+    async def _stage(self, arrival: Arrival) -> bytearray:
+        """A staging buffer for one streamed push. At most `_staging_limit` exist; the
+        last free one is kept for the push whose turn it is, so the round cannot
+        deadlock with every buffer held by pushes that must wait for it."""
+        if self._may_stage(arrival):
+            self._staging_used += 1
+        else:
+            arrival.stage = asyncio.get_running_loop().create_future()
+            self._staging_waiters[arrival.member.worker_id] = arrival
+            try:
+                await arrival.stage  # _grant_staging counts the buffer for us
+            except BaseException:
+                if arrival.stage.done() and not arrival.stage.cancelled():  # granted, then cut off
+                    self._staging_used -= 1
+                    self._grant_staging()
+                raise
+            finally:
+                self._staging_waiters.pop(arrival.member.worker_id, None)
+        arrival.staged = True
+        return self._staging_free.pop() if self._staging_free else bytearray(self.model.nbytes)
+
+    def _may_stage(self, arrival: Arrival) -> bool:
+        free = self._staging_limit - self._staging_used
+        return free >= 2 or (free >= 1 and self._may_fold(arrival))
+
+    def _unstage(self, arrival: Arrival, buffer: bytearray | None) -> None:
+        if not arrival.staged:
+            return
+        arrival.staged = False
+        self._staging_used -= 1
+        if buffer is not None and len(buffer) == self.model.nbytes:
+            self._staging_free.append(buffer)
+        self._grant_staging()
+
+    def _grant_staging(self) -> None:
+        for a in sorted(self._staging_waiters.values(), key=lambda a: a.member.index):
+            if a.stage is not None and not a.stage.done() and self._may_stage(a):
+                self._staging_used += 1
+                a.stage.set_result(None)
+
     # ------------------------------------------------------------------- barrier
-    def _my_turn(self, arrival: Arrival) -> bool:
-        """Fold in worker-index order: every lower active worker is already in."""
-        idx = arrival.member.index
+    @staticmethod
+    async def _wait(event: asyncio.Event) -> None:
+        if not event.is_set():
+            await event.wait()
+
+    def _blocking_index(self) -> int | None:
+        """The lowest index whose fold the round waits for: active, not folded, and
+        (before the timeout) whether or not it has pushed yet."""
+        best = None
         for m in self.members.values():
-            if m.index < idx and m.active:
-                other = self.arrivals.get(m.worker_id)
-                if other is None and self._timed_out:
-                    continue  # past the timeout nobody waits for a worker that sent nothing
-                if other is None or not other.folded:
-                    return False
-        return True
+            if not m.active or (best is not None and m.index >= best):
+                continue
+            a = self.arrivals.get(m.worker_id)
+            if (a is not None and a.folded) or (a is None and self._timed_out):
+                continue
+            best = m.index
+        return best
+
+    def _may_fold(self, arrival: Arrival) -> bool:
+        """Fold in worker-index order: every lower active worker is already in."""
+        b = self._blocking_index()
+        return b is None or arrival.member.index <= b
+
+    def _wake_turns(self) -> None:
+        """After any change of the round: let the push(es) whose turn it is fold."""
+        b = self._blocking_index()
+        for a in self.arrivals.values():
+            if not a.folded and not a.turn.is_set() and (b is None or a.member.index <= b):
+                a.turn.set()
+        if self._staging_waiters:
+            self._grant_staging()
 
     def _need(self) -> int:
         # Until `barrier_size` workers have joined, a round waits for that many
@@ -382,6 +531,7 @@ class ParameterServerCore:
             return
         self._timed_out = True
         self._drop_stragglers_if_due()
+        self._wake_turns()
         self._close_soon()
 
     def _drop_stragglers_if_due(self) -> None:
@@ -396,7 +546,6 @@ class ParameterServerCore:
                 self.metrics.stragglers_dropped.inc()
                 log.warning("round %d: dropped straggler %s", self.model.version, m.worker_id)
         self._update_active_gauge()
-        self._changed.notify()
 
     def _close_soon(self) -> None:
         """Schedule the close of a ready round; from now on the round takes no new pushes."""
@@ -417,7 +566,6 @@ class ParameterServerCore:
         scores = [a.score for a in arrivals]
         alpha, beta = self.rule.coefficients(scores, self.h)
         weights = alpha * np.asarray(scores, np.float64) + beta
-        merged, statistics = self.sums.merged(alpha, beta), self.sums.statistics()
         round_steps = sum(a.env_steps for a in arrivals)
         # What a checkpoint written during the step must record (the counters move at release).
         self.counters_after_step = (self.rounds_completed + 1, self.env_steps + round_steps)
@@ -425,10 +573,7 @@ class ParameterServerCore:
         version = self.model.version
         post = None
         try:
-            if self.model.nbytes < _INLINE_STEP_BYTES:  # a thread hop costs more than a small step
-                post = self._step(merged, statistics)
-            else:
-                post = await asyncio.to_thread(self._step, merged, statistics)
+            post = await self._offload(self._step, alpha, beta)
         except Exception:  # never wedge the barrier: release the next version with the weights as they are
             log.exception("round %d: merge or step failed; releasing version %d without this update",
                           version, version + 1)
@@ -455,7 +600,7 @@ class ParameterServerCore:
         self.rounds_completed, self.env_steps = self.counters_after_step
         self._closing = False
         self._update_active_gauge()
-        self._changed.notify()
+        self._announce_release()
         if post is not None:
             task = asyncio.ensure_future(asyncio.to_thread(post))
             self._background.add(task)
@@ -466,8 +611,9 @@ class ParameterServerCore:
             except Exception:  # a broken listener must not stop training
                 log.exception("round listener failed")
 
-    def _step(self, merged, statistics):
-        self.model.step(merged, statistics, self.kind)
+    def _step(self, alpha: float, beta: float):
+        self.sums.merged_into(alpha, beta, self.model.update_buffers)
+        self.model.step(self.sums.statistics(), self.kind)
         self.model.release()
         return self.after_step(self) if self.after_step else None
 
@@ -499,7 +645,9 @@ class ParameterServerCore:
     def _set_layout(self, specs: list[Spec]) -> None:
         self.model.set_layout(specs)
         self.sums = RoundSums(specs, weighted=self.rule.scored)
-        self._staging = bytearray(sum(s.nbytes for s in specs))
+        nbytes = sum(s.nbytes for s in specs)
+        self._staging_free = []
+        self._staging_limit = max(2, self.settings.staging_bytes // max(nbytes, 1))
 
     def _parse_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
         specs = [Spec.from_proto(t) for t in tensors]
@@ -536,6 +684,11 @@ class ParameterServerCore:
             if s.role != want.role:
                 raise errors.InvalidUpdate(f"tensor {s.name!r}: role differs from the run's", "wrong_role")
         return specs
+
+    def uses_shm(self, worker_id: str) -> bool:
+        """Whether this worker negotiated the same-host shared-memory path."""
+        m = self.members.get(worker_id)
+        return m is not None and m.shm
 
     def _member(self, worker_id: str) -> Member:
         member = self.members.get(worker_id)

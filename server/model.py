@@ -1,9 +1,9 @@
-"""The server's model: named tensors, their optimizer, and the released snapshot.
+"""The server's model: named tensors, their optimizer, and the released version.
 
 The server knows no network architecture. It holds whatever tensors the first
 worker (or a checkpoint) proposed, applies merged gradients with a torch
-optimizer, and keeps the bytes of the latest released version so that any
-number of pulls can stream them without touching the live tensors.
+optimizer, and releases the bytes of each version once (server/released.py) so
+that any number of pulls read them without touching the live tensors.
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
+from rlps.server.released import Released, ReleasedStore
+from rlps.server.sums import all_finite
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
@@ -29,10 +31,11 @@ def to_torch(array: np.ndarray, spec: Spec) -> torch.Tensor:
     return torch.from_numpy(np.array(array, copy=True)).reshape(spec.shape)
 
 
-def as_float64(array: np.ndarray, spec: Spec) -> np.ndarray:
-    """The values of a wire array as float64 (for accumulation)."""
+def as_numeric(array: np.ndarray, spec: Spec) -> np.ndarray:
+    """A wire array as NumPy can compute with it: itself, or float32 values for bfloat16
+    (stored as uint16 words; NumPy has no bfloat16)."""
     if spec.dtype == pb.BFLOAT16:
-        return torch.from_numpy(array.view(np.int16)).view(torch.bfloat16).to(torch.float64).numpy()
+        return torch.from_numpy(array.view(np.int16)).view(torch.bfloat16).to(torch.float32).numpy()
     return array
 
 
@@ -46,7 +49,7 @@ def wire_bytes(t: torch.Tensor) -> memoryview:
 class Model:
     """Tensors in layout order, an optimizer over the PARAMETER ones, a version."""
 
-    def __init__(self, optimizer: str = "adam", lr: float = 5e-3):
+    def __init__(self, optimizer: str = "adam", lr: float = 5e-3, use_shm: bool = False):
         if optimizer not in OPTIMIZERS:
             raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
         self.optimizer_name = optimizer
@@ -55,7 +58,20 @@ class Model:
         self.tensors: dict[str, torch.Tensor] = {}
         self.optimizer: torch.optim.Optimizer | None = None
         self.version = 0
-        self.snapshot: bytes = b""
+        self.store = ReleasedStore(use_shm)
+        #: Per PARAMETER tensor, the merged update in the tensor's dtype, written in place
+        #: by RoundSums.merged_into (float32 for bfloat16 tensors: NumPy has no bfloat16).
+        self.update_buffers: dict[str, np.ndarray] = {}
+
+    @property
+    def released(self) -> Released:
+        assert self.store.current is not None
+        return self.store.current
+
+    @property
+    def snapshot(self) -> bytes:
+        """A copy of the released bytes (for tests and tools)."""
+        return bytes(self.store.current.view) if self.store.current else b""
 
     @property
     def initialized(self) -> bool:
@@ -82,23 +98,24 @@ class Model:
         else:
             self.optimizer = torch.optim.SGD(params, lr=self.lr)
         self.version = version
+        self.update_buffers = {
+            s.name: np.empty(s.shape, np.float32 if s.dtype == pb.BFLOAT16 else s.numpy_dtype)
+            for s, _ in self.parameters()}
         self.release()
 
-    def step(self, merged: Mapping[str, np.ndarray], statistics: Mapping[str, np.ndarray],
-             kind: str) -> None:
-        """Apply one round: an optimizer step on gradients, or new parameters (FedAvg).
-
-        STATISTIC tensors always get the round's summed increments added.
+    def step(self, statistics: Mapping[str, np.ndarray], kind: str) -> None:
+        """Apply one round from `update_buffers`: an optimizer step on gradients, or new
+        parameters (FedAvg). STATISTIC tensors always get the round's summed increments added.
         """
         assert self.optimizer is not None
         with torch.no_grad():
-            # Convert and check everything before touching the model: each push was finite,
-            # but their sum can still overflow the tensor's dtype (float16).
-            update = {s.name: torch.from_numpy(np.asarray(merged[s.name])).to(t.dtype).reshape(s.shape)
+            # Check everything before touching the model: each push was finite, but their
+            # sum can still overflow the tensor's dtype (float16).
+            update = {s.name: torch.from_numpy(self.update_buffers[s.name]).to(t.dtype)
                       for s, t in self.parameters()}
             incs = {n: torch.from_numpy(np.asarray(v)).to(self.tensors[n].dtype).reshape(self.tensors[n].shape)
                     for n, v in statistics.items()}
-            bad = [n for n, u in (*update.items(), *incs.items()) if not bool(torch.isfinite(u).all())]
+            bad = [n for n, u in (*update.items(), *incs.items()) if not _finite(u)]
             if bad:
                 raise FloatingPointError(f"merged update of {', '.join(bad)} is not finite in its dtype")
             if kind == "gradient":
@@ -113,7 +130,13 @@ class Model:
                 self.tensors[name].add_(inc)
         self.version += 1
 
-    def release(self) -> None:
-        """Freeze the current tensors as the bytes every pull of this version streams."""
+    def release(self) -> Released:
+        """Freeze the current tensors as the bytes every pull of this version reads."""
         assert self.specs is not None
-        self.snapshot = b"".join(wire_bytes(self.tensors[s.name]) for s in self.specs)
+        return self.store.write(self.version, self.specs, [wire_bytes(self.tensors[s.name]) for s in self.specs])
+
+
+def _finite(t: torch.Tensor) -> bool:
+    if t.dtype == torch.bfloat16:
+        return bool(torch.isfinite(t.sum(dtype=torch.float32)) or torch.isfinite(t).all())
+    return all_finite(t.numpy())

@@ -11,12 +11,13 @@ import asyncio
 import functools
 import hmac
 import time
-from typing import AsyncIterator
+from typing import AsyncIterator, Iterator
 
 import grpc
 
 from rlps.server import errors
 from rlps.server.core import ParameterServerCore
+from rlps.server.released import Released
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import DEFAULT_CHUNK_BYTES, chunk_data, chunk_decoder, encode_chunk
@@ -97,7 +98,8 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
     # ------------------------------------------------------------------- calls
     @_handled("Join")
     async def Join(self, request: pb.JoinRequest, context) -> pb.JoinResponse:
-        return self.core.join(request.name, request.tensors)
+        return self.core.join(request.name, request.tensors,
+                              request.shm_probe if request.HasField("shm_probe") else None, request.shm_token)
 
     @_handled("Leave")
     async def Leave(self, request: pb.LeaveRequest, context) -> pb.LeaveResponse:
@@ -123,33 +125,154 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
 
         async def data() -> AsyncIterator[memoryview]:
-            # A push that stalls mid-stream would hold the barrier's staging buffer and
-            # the round: each chunk must arrive within the header timeout, and within
-            # the barrier timeout (a stalled push is a straggler).
-            limit = min(self.core.settings.header_timeout, self.core.settings.barrier_timeout)
-            while True:
-                try:
-                    msg = await asyncio.wait_for(stream.__anext__(), limit)
-                except StopAsyncIteration:
-                    return
-                except asyncio.TimeoutError:
-                    raise errors.HeaderTimeout(f"push stalled: no data for {limit:g} s") from None
-                chunk = chunk_data(msg)
-                if chunk is None:
-                    raise errors.InvalidUpdate("a second PushHeader inside one push", "invalid")
+            while (chunk := await self._next_data(stream)) is not None:
                 yield chunk
 
         return await self.core.push(first.header, data())
 
+    async def _next_data(self, stream) -> memoryview | None:
+        """The next data chunk of a push, None at the end of the stream.
+
+        A push that stalls mid-stream would hold a staging buffer and the round:
+        each chunk must arrive within the header timeout, and within the barrier
+        timeout (a stalled push is a straggler)."""
+        limit = min(self.core.settings.header_timeout, self.core.settings.barrier_timeout)
+        try:
+            msg = await asyncio.wait_for(stream.__anext__(), limit)
+        except StopAsyncIteration:
+            return None
+        except asyncio.TimeoutError:
+            raise errors.HeaderTimeout(f"push stalled: no data for {limit:g} s") from None
+        chunk = chunk_data(msg)
+        if chunk is None:
+            raise errors.InvalidUpdate("a second header inside one push", "invalid")
+        return chunk
+
     @_handled("PullWeights", streaming_response=True)
     async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
-        version, specs, snapshot = await self.core.pull(request.min_version, request.worker_id)
-        yield pb.PullChunk(header=pb.PullHeader(
-            version=version, tensors=[s.to_proto() for s in specs], total_bytes=len(snapshot)))
-        view = memoryview(snapshot)
-        step = self.chunk_bytes
-        for pos in range(0, len(snapshot), step):
-            yield view[pos:pos + step]  # encode_chunk writes it as a PullChunk.data
+        released = await self.core.released_version(request.min_version, request.worker_id)
+        for item in self._weights(released, request, pb.PullChunk):
+            yield item
+
+    def _weights(self, released: Released, request: pb.PullRequest, message_cls) -> Iterator:
+        """A released version as a header plus data chunks, or a header naming its
+        shared-memory slot when the worker negotiated shared memory."""
+        header = pb.PullHeader(version=released.version, tensors=[s.to_proto() for s in released.specs],
+                               total_bytes=len(released.view))
+        ref = released.shm_ref() if request.shm and self.core.uses_shm(request.worker_id) else None
+        if ref is not None:
+            header.shm.CopyFrom(ref)
+            yield message_cls(header=header)
+            return
+        yield message_cls(header=header)
+        released.hold()  # the slot is not reused while this pull streams from it
+        try:
+            view, step = released.view, self.chunk_bytes
+            for pos in range(0, len(view), step):
+                yield view[pos:pos + step]  # encode_chunk writes it as a data message
+        finally:
+            released.drop()
+
+    # ------------------------------------------------------------------ session
+    async def Session(self, request_iterator: AsyncIterator, context) -> AsyncIterator:
+        """One worker's long-lived stream: pushes, pulls and exchanges, answered in order."""
+        t0 = time.monotonic()
+        try:
+            self._authorize(context)
+        except errors.Refused as e:
+            self._reject(e, context)
+            self._count("Session", e.code, t0)
+            await context.abort(e.code, str(e))
+        stream = request_iterator.__aiter__()
+        code = grpc.StatusCode.OK
+        try:
+            while True:
+                try:
+                    msg = await stream.__anext__()
+                except StopAsyncIteration:
+                    return
+                kind = msg.WhichOneof("payload") if chunk_data(msg) is None else "data"
+                if kind in ("push", "exchange"):
+                    header = getattr(msg, kind)
+                    ack = await self._session_push(header, stream)
+                    yield ack
+                    if kind == "exchange":
+                        after = (ack.ack.next_version if ack.WhichOneof("payload") == "ack" else 0)
+                        # The weights come in shared memory when this worker negotiated it.
+                        pull = pb.PullRequest(worker_id=header.worker_id, min_version=after, shm=True)
+                        async for item in self._session_pull(pull):
+                            yield item
+                elif kind == "pull":
+                    async for item in self._session_pull(msg.pull):
+                        yield item
+                else:
+                    e = errors.InvalidUpdate("a session message must be push, pull or exchange", "invalid")
+                    self._reject(e)
+                    yield _session_error(e)
+        except errors.Refused as e:  # the stream itself broke (a push cut off or stalled)
+            code = e.code
+            self._reject(e, context)
+            await context.abort(e.code, str(e))
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED
+            raise
+        finally:
+            self._count("Session", code, t0)
+
+    async def _session_push(self, header: pb.PushHeader, stream) -> pb.SessionResponse:
+        """One push inside a session: exactly total_bytes of data follow (none for shared memory)."""
+        t0, code = time.monotonic(), grpc.StatusCode.OK
+        expect = 0 if header.HasField("shm") else header.total_bytes
+        got = 0
+
+        async def data() -> AsyncIterator[memoryview]:
+            nonlocal got
+            while got < expect:
+                chunk = await self._next_data(stream)
+                if chunk is None:
+                    raise errors.StreamCut(f"session ended after {got} of {expect} bytes of a push")
+                got += len(chunk)
+                yield chunk
+
+        try:
+            if not header.HasField("shm") and not header.total_bytes:
+                raise errors.InvalidUpdate("a push in a session must declare total_bytes", "wrong_length")
+            answer = pb.SessionResponse(ack=await self.core.push(header, data()))
+        except (errors.StreamCut, errors.HeaderTimeout) as e:
+            code = e.code
+            raise
+        except errors.Refused as e:
+            code = e.code
+            self._reject(e)
+            answer = _session_error(e)
+        finally:
+            self._count("PushGradient", code, t0)
+        async for _ in data():  # the rest of a refused push's bytes
+            pass
+        return answer
+
+    async def _session_pull(self, request: pb.PullRequest) -> AsyncIterator:
+        t0, code = time.monotonic(), grpc.StatusCode.OK
+        try:
+            try:
+                released = await self.core.released_version(request.min_version, request.worker_id)
+            except errors.Refused as e:
+                code = e.code
+                self._reject(e)
+                yield _session_error(e)
+                return
+            for item in self._weights(released, request, _weights_message):
+                yield item
+        finally:
+            self._count("PullWeights", code, t0)
+
+
+def _weights_message(header: pb.PullHeader) -> pb.SessionResponse:
+    return pb.SessionResponse(weights=header)
+
+
+def _session_error(e: errors.Refused) -> pb.SessionResponse:
+    return pb.SessionResponse(error=pb.SessionError(code=e.code.value[0], message=str(e), reason=e.reason))
 
 
 def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server) -> None:
@@ -173,6 +296,9 @@ def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server) ->
             response_serializer=pb.PushResponse.SerializeToString),
         "PullWeights": grpc.unary_stream_rpc_method_handler(
             servicer.PullWeights, request_deserializer=pb.PullRequest.FromString,
+            response_serializer=encode_chunk),
+        "Session": grpc.stream_stream_rpc_method_handler(
+            servicer.Session, request_deserializer=chunk_decoder(pb.SessionRequest),
             response_serializer=encode_chunk),
     }
     name = pb.DESCRIPTOR.services_by_name["ParameterServer"].full_name

@@ -11,6 +11,13 @@ otherwise cancel catastrophically in alpha * S1 - alpha * r_min * S0. Sums are
 float64 whatever the tensors' dtype.
 
 STATISTIC tensors are summed without weights: their increments add up.
+
+The hot loops touch each byte once and allocate nothing per push: NumPy's
+ufuncs with ``out=`` cast float32 into the float64 sums in small internal
+buffers, products go through one reused block, and tensors of millions of
+elements are cut into ranges that run on every core at once (NumPy releases
+the GIL). Every element is added in the same order whatever the split, so the
+sums are bit-for-bit those of one plain loop.
 """
 
 from __future__ import annotations
@@ -19,51 +26,109 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from rlps.parallel import parallel
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
+
+#: Elements per block of a blocked loop: a float64 block stays in the L2 cache.
+BLOCK = 1 << 16
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """No NaN or inf in `a`, checked on its own dtype without a full-size temporary.
+
+    A sum is finite only if every term is (inf and NaN propagate), so one
+    reduction decides the common case; a non-finite sum (overflow of finite
+    values, or a real inf/NaN) is settled block by block.
+    """
+    flat = a.reshape(-1)
+    if flat.size == 0 or flat.dtype.kind != "f":
+        return True
+    acc = np.float32 if flat.dtype.itemsize < 4 else None  # float16 sums overflow at 65504
+
+    def check(lo: int, hi: int) -> bool:
+        part = flat[lo:hi]
+        if np.isfinite(np.add.reduce(part, dtype=acc)):
+            return True
+        return all(np.isfinite(part[i:i + BLOCK]).all() for i in range(0, hi - lo, BLOCK))
+
+    return all(parallel(flat.size, check))
 
 
 class RoundSums:
     def __init__(self, specs: Sequence[Spec], weighted: bool):
         self.specs = list(specs)
         self.weighted = weighted
-        self.s0 = {s.name: np.zeros(s.shape, np.float64) for s in specs}
-        self.s1 = {s.name: np.zeros(s.shape, np.float64) for s in specs
+        self.s0 = {s.name: np.zeros(s.numel, np.float64) for s in specs}
+        self.s1 = {s.name: np.zeros(s.numel, np.float64) for s in specs
                    if weighted and s.role == pb.PARAMETER}
         self.a_ref: float | None = None
         self.count = 0
 
     def reset(self) -> None:
-        for arr in (*self.s0.values(), *self.s1.values()):
-            arr.fill(0.0)
         self.a_ref = None
-        self.count = 0
+        self.count = 0  # the next fold overwrites instead of adding: no fill pass needed
 
     def fold(self, values: Mapping[str, np.ndarray], score: float) -> None:
-        """Add one validated update (values as float64-castable arrays)."""
-        if self.a_ref is None:
+        """Add one validated update (float32/float64/float16 arrays; bfloat16 as float32)."""
+        first = self.count == 0
+        if first:
             self.a_ref = score
         delta = score - self.a_ref
         for s in self.specs:
-            v = values[s.name]
-            self.s0[s.name] += v
-            if s.name in self.s1 and delta != 0.0:
-                # float64 product: a Python float times a float32 array stays float32 (NEP 50)
-                self.s1[s.name] += np.multiply(v, delta, dtype=np.float64)
+            v = values[s.name].reshape(-1)
+            s0 = self.s0[s.name]
+            s1 = self.s1.get(s.name)
+
+            def fold_range(lo: int, hi: int, v=v, s0=s0, s1=s1) -> None:
+                if first:
+                    np.copyto(s0[lo:hi], v[lo:hi])
+                    if s1 is not None:
+                        s1[lo:hi].fill(0.0)
+                    return
+                np.add(s0[lo:hi], v[lo:hi], out=s0[lo:hi])
+                if s1 is not None and delta != 0.0:
+                    tmp = np.empty(min(BLOCK, hi - lo), np.float64)
+                    for i in range(lo, hi, BLOCK):
+                        j = min(hi, i + BLOCK)
+                        t = tmp[:j - i]
+                        # float64 product: a Python float times a float32 array stays float32 (NEP 50)
+                        np.multiply(v[i:j], delta, out=t, dtype=np.float64)
+                        np.add(s1[i:j], t, out=s1[i:j])
+
+            parallel(v.size, fold_range)
         self.count += 1
 
-    def merged(self, alpha: float, beta: float) -> dict[str, np.ndarray]:
-        """sum_i w_i g_i for every PARAMETER tensor."""
-        a_ref = self.a_ref or 0.0
-        out = {}
+    def merged_into(self, alpha: float, beta: float, out: Mapping[str, np.ndarray]) -> None:
+        """Write sum_i w_i g_i of every PARAMETER tensor into `out` (in out's dtype)."""
+        c0 = beta + alpha * (self.a_ref or 0.0)
         for s in self.specs:
             if s.role != pb.PARAMETER:
                 continue
-            m = (beta + alpha * a_ref) * self.s0[s.name]
-            if s.name in self.s1 and alpha != 0.0:
-                m += alpha * self.s1[s.name]
-            out[s.name] = m
+            s0, dst = self.s0[s.name], out[s.name].reshape(-1)
+            s1 = self.s1.get(s.name) if alpha != 0.0 else None
+
+            @np.errstate(over="ignore")  # overflow to inf in a narrow dtype: Model.step refuses it
+            def merge_range(lo: int, hi: int, s0=s0, s1=s1, dst=dst) -> None:
+                if s1 is None:
+                    np.multiply(s0[lo:hi], c0, out=dst[lo:hi], casting="same_kind")
+                    return
+                tmp, tmp1 = np.empty(min(BLOCK, hi - lo)), np.empty(min(BLOCK, hi - lo))
+                for i in range(lo, hi, BLOCK):
+                    j = min(hi, i + BLOCK)
+                    t, t1 = tmp[:j - i], tmp1[:j - i]
+                    np.multiply(s0[i:j], c0, out=t)
+                    np.multiply(s1[i:j], alpha, out=t1)
+                    np.add(t, t1, out=t)
+                    np.copyto(dst[i:j], t, casting="same_kind")
+
+            parallel(s0.size, merge_range)
+
+    def merged(self, alpha: float, beta: float) -> dict[str, np.ndarray]:
+        """sum_i w_i g_i for every PARAMETER tensor, as new float64 arrays (tests, tools)."""
+        out = {s.name: np.empty(s.shape, np.float64) for s in self.specs if s.role == pb.PARAMETER}
+        self.merged_into(alpha, beta, out)
         return out
 
     def statistics(self) -> dict[str, np.ndarray]:
-        return {s.name: self.s0[s.name] for s in self.specs if s.role == pb.STATISTIC}
+        return {s.name: self.s0[s.name].reshape(s.shape) for s in self.specs if s.role == pb.STATISTIC}

@@ -20,7 +20,10 @@ from typing import Callable, Iterable, Iterator, Mapping, TypeVar
 import grpc
 import numpy as np
 
+from rlps import shm
 from rlps.channel import CLIENT_OPTIONS
+from rlps.parallel import copy_bytes
+from rlps.session import Session, SessionRefused, Watchdog
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, ROLE_NAMES, Spec, chunk_data, chunk_decoder,
@@ -43,7 +46,11 @@ class RlpsClientError(Exception):
 
 
 class StalePushError(RlpsClientError):
-    """The round this push was for has closed (or is not open yet): pull and carry on."""
+    """The round this push was for has closed (or is not open yet): pull and carry on.
+
+    From exchange(), `weights` holds the latest released weights, sent with the refusal."""
+
+    weights: "Weights | None" = None
 
 
 @dataclass(frozen=True)
@@ -73,12 +80,16 @@ class JoinInfo:
     specs: list[tuple[str, str, tuple[int, ...], str]]
     needs_initial_weights: bool
     version: int
+    #: Same-host shared memory was negotiated: tensors skip the byte stream.
+    shm: bool = False
 
 
 @dataclass
 class Weights:
     version: int
     tensors: dict[str, np.ndarray]
+    #: For exchange(): how the server acknowledged the push.
+    pushed: "PushResult | None" = None
 
 
 @dataclass(frozen=True)
@@ -89,11 +100,33 @@ class PushResult:
 
 
 class ParameterServerClient:
+    """A worker's connection to an rlps server.
+
+    session: use one long-lived Session stream for pushes, pulls and exchanges
+        (one message each way per round instead of two call set-ups); falls back
+        to PushGradient/PullWeights by itself against a server without it.
+    shm: negotiate same-host shared memory at Join (tensors then skip the byte
+        stream); falls back to the byte stream by itself. Also off with RLPS_SHM=0.
+    recycle: pulled arrays live in two buffers that the pulls take in turn, so a
+        pull allocates nothing; a Weights' arrays are then overwritten by the
+        next-but-one pull (copy them, or load them into a model, before that).
+    """
+
     def __init__(self, target: str, *, name: str = "", token: str | None = None,
                  root_certificates: bytes | None = None, private_key: bytes | None = None,
                  certificate_chain: bytes | None = None, timeout: float = 30.0, push_timeout: float = 600.0,
-                 pull_timeout: float = 600.0, retries: int = 8, chunk_bytes: int = DEFAULT_CHUNK_BYTES):
+                 pull_timeout: float = 600.0, retries: int = 8, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+                 session: bool = True, shm: bool = True, recycle: bool = False):
         self.target = target
+        self.use_session = session
+        self.use_shm = shm and os.environ.get("RLPS_SHM", "1") not in ("0", "false", "off")
+        self.recycle = recycle
+        self._session: Session | None = None
+        self._watchdog: Watchdog | None = None
+        self._shm_ok = False
+        self._push_segment: "shm.Segment | None" = None
+        self._attached = None
+        self._buffers: list[bytearray] = []
         # A name makes Join idempotent: a retried Join whose first answer was lost
         # must not register a second (phantom) worker.
         self.name = name or f"client-{uuid.uuid4().hex[:12]}"
@@ -117,6 +150,7 @@ class ParameterServerClient:
 
     # ----------------------------------------------------------- connection
     def _connect(self) -> None:
+        self._drop_session()
         if self._channel is not None:
             self._channel.close()
         root, key, chain = self._tls
@@ -143,11 +177,72 @@ class ParameterServerClient:
         self._cancelled = True
         for call in list(self._inflight):
             call.cancel()
+        if self._session is not None:
+            self._session.cancel()
 
     def close(self) -> None:
+        self._drop_session()
         if self._channel is not None:
             self._channel.close()
             self._channel = None
+        if self._push_segment is not None:
+            self._push_segment.close()
+            self._push_segment = None
+        if self._attached is not None:
+            self._attached.close()
+            self._attached = None
+
+    def __del__(self) -> None:
+        try:
+            if self._push_segment is not None:  # never leave a segment in /dev/shm behind
+                self._push_segment.close()
+        except Exception:
+            pass
+
+    # ----------------------------------------------------------- session
+    def _drop_session(self) -> None:
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def _open_session(self) -> Session | None:
+        """The open session, opening one if needed; None when sessions are off or unsupported."""
+        if not self.use_session:
+            return None
+        if self._session is None or self._session.closed:
+            if self._watchdog is None:
+                self._watchdog = Watchdog()
+            self._session = Session(self._channel, self._metadata, self._watchdog)
+        return self._session
+
+    def _in_session(self, op: Callable[[Session], T], deadline: float) -> T:
+        """Run one operation on the session under `deadline` seconds; a transport error
+        drops the session (the next operation opens a new one)."""
+        sess = self._open_session()
+        sess.arm(deadline)
+        try:
+            return op(sess)
+        except SessionRefused:
+            raise
+        except grpc.RpcError as e:
+            self._drop_session()
+            if e.code() == grpc.StatusCode.UNIMPLEMENTED:  # an older server: plain calls from now on
+                log.info("server has no Session call: using PushGradient/PullWeights")
+                self.use_session = False
+            raise
+        finally:
+            sess.disarm()
+
+    @staticmethod
+    def _answer(sess: Session, want: str):
+        msg = sess.recv()
+        kind = "data" if isinstance(msg, memoryview) else msg.WhichOneof("payload")
+        if kind == "error":
+            raise SessionRefused(msg.error)
+        if kind != want:
+            sess.close()
+            raise RlpsClientError(grpc.StatusCode.INTERNAL, f"session answered {kind}, expected {want}")
+        return getattr(msg, want)
 
     def __enter__(self) -> "ParameterServerClient":
         return self
@@ -197,15 +292,26 @@ class ParameterServerClient:
         return self._call(self._join_once, rejoin=False)
 
     def _join_once(self) -> JoinInfo:
-        resp = self._stub.Join(
-            pb.JoinRequest(name=self.name, tensors=[s.to_proto() for s in self._join_specs]),
-            timeout=self.timeout, metadata=self._metadata)
+        req = pb.JoinRequest(name=self.name, tensors=[s.to_proto() for s in self._join_specs])
+        probe = None
+        if self.use_shm and shm.available():
+            try:
+                probe, token = shm.make_probe()
+                req.shm_probe.name, req.shm_token = probe.name, token
+            except shm.ShmError as e:
+                log.info("no shared memory here (%s): streaming tensors", e)
+        try:
+            resp = self._stub.Join(req, timeout=self.timeout, metadata=self._metadata)
+        finally:
+            if probe is not None:
+                probe.close()
         self.worker_id = resp.worker_id
         self.name = self.name or resp.worker_id
+        self._shm_ok = resp.shm
         self.info = JoinInfo(
             resp.worker_id, resp.worker_index, Settings.from_proto(resp.settings),
             [(t.name, DTYPE_NAMES[t.dtype], tuple(t.shape), ROLE_NAMES[t.role]) for t in resp.tensors],
-            resp.needs_initial_weights, resp.version)
+            resp.needs_initial_weights, resp.version, resp.shm)
         return self.info
 
     def leave(self) -> None:
@@ -231,31 +337,137 @@ class ParameterServerClient:
             want[0] = 0
 
         def once() -> Weights:
-            stream = self._pull(pb.PullRequest(worker_id=self.worker_id or "", min_version=want[0]),
-                                timeout=deadline, metadata=self._metadata)
-            header: pb.PullHeader | None = None
-            buf = bytearray()
-            pos = 0
-            self._inflight.add(stream)
-            try:
-                for msg in stream:
-                    data = chunk_data(msg)
-                    if data is None:
-                        header = msg.header
-                        buf = bytearray(header.total_bytes)
-                    else:
-                        n = len(data)
-                        buf[pos:pos + n] = data
-                        pos += n
-            finally:
-                self._inflight.discard(stream)
-            if header is None or pos != header.total_bytes:
-                raise RlpsClientError(grpc.StatusCode.DATA_LOSS,
-                                      f"pull ended after {pos} bytes of {header.total_bytes if header else '?'}")
-            specs = [Spec.from_proto(t) for t in header.tensors]
-            return Weights(header.version, split(specs, buf))
+            if self._open_session() is not None:
+                return self._in_session(lambda sess: self._session_pull(sess, want[0]), deadline)
+            return self._unary_pull(want[0], deadline)
 
         return self._call(once, rejoined_hook=after_rejoin)
+
+    def _pull_request(self, min_version: int) -> pb.PullRequest:
+        return pb.PullRequest(worker_id=self.worker_id or "", min_version=min_version, shm=self._shm_ok)
+
+    def _session_pull(self, sess: Session, min_version: int) -> Weights:
+        sess.send(pb.SessionRequest(pull=self._pull_request(min_version)))
+        return self._read_weights(sess, self._answer(sess, "weights"))
+
+    def _read_weights(self, sess: Session, header: pb.PullHeader) -> Weights:
+        """The weights a header announces: from shared memory, or the data messages after it."""
+        if header.HasField("shm"):
+            got = self._read_shm(header)
+            if got is not None:
+                return got
+            # The slot was overwritten while we read (we were slow): take the latest by stream.
+            sess.send(pb.SessionRequest(pull=pb.PullRequest(worker_id=self.worker_id or "", min_version=0)))
+            header = self._answer(sess, "weights")
+        buf = self._buffer(header.total_bytes)
+        view, pos = memoryview(buf), 0
+        while pos < header.total_bytes:
+            data = sess.recv()
+            if not isinstance(data, memoryview):
+                data = chunk_data(data)
+                if data is None:
+                    raise RlpsClientError(grpc.StatusCode.DATA_LOSS, "weights ended early in the session")
+            view[pos:pos + len(data)] = data
+            pos += len(data)
+        return self._weights(header, buf)
+
+    def _read_shm(self, header: pb.PullHeader) -> Weights | None:
+        ref = header.shm
+        if self._attached is None:
+            self._attached = shm.Attached(limit=4)
+        try:
+            seg = self._attached.get(ref.name)
+            if seg.sequence(ref.offset) != ref.sequence:
+                return None
+            buf = self._buffer(ref.length)
+            copy_bytes(memoryview(buf), seg.view(ref.offset, ref.length))
+            if seg.sequence(ref.offset) != ref.sequence:
+                return None
+        except shm.ShmError as e:
+            log.info("shared-memory weights unreadable (%s): streaming from now on", e)
+            self._shm_ok = False
+            return None
+        return self._weights(header, buf)
+
+    def _buffer(self, nbytes: int) -> bytearray:
+        """Where a pull lands: a fresh buffer, or (recycle) the older of two kept ones."""
+        if not self.recycle:
+            return bytearray(nbytes)
+        self._buffers = [b for b in self._buffers if len(b) == nbytes]
+        if len(self._buffers) < 2:
+            self._buffers.append(bytearray(nbytes))
+        else:
+            self._buffers.append(self._buffers.pop(0))
+        return self._buffers[-1]
+
+    @staticmethod
+    def _weights(header: pb.PullHeader, buf: bytearray) -> Weights:
+        return Weights(header.version, split([Spec.from_proto(t) for t in header.tensors], buf))
+
+    def _unary_pull(self, min_version: int, deadline: float) -> Weights:
+        stream = self._pull(self._pull_request(min_version), timeout=deadline, metadata=self._metadata)
+        header: pb.PullHeader | None = None
+        buf = bytearray()
+        pos = 0
+        self._inflight.add(stream)
+        try:
+            for msg in stream:
+                data = chunk_data(msg)
+                if data is None:
+                    header = msg.header
+                    if header.HasField("shm"):
+                        stream.cancel()
+                        got = self._read_shm(header)
+                        return got if got is not None else self._unary_pull(0, deadline)
+                    buf = self._buffer(header.total_bytes)
+                else:
+                    n = len(data)
+                    buf[pos:pos + n] = data
+                    pos += n
+        finally:
+            self._inflight.discard(stream)
+        if header is None or pos != header.total_bytes:
+            raise RlpsClientError(grpc.StatusCode.DATA_LOSS,
+                                  f"pull ended after {pos} bytes of {header.total_bytes if header else '?'}")
+        return self._weights(header, buf)
+
+    def _header(self, version: int, specs: list[Spec], views: list[memoryview], *, reward: float, loss: float,
+                num_samples: int, kind: str, env_steps: int) -> pb.PushHeader:
+        header = pb.PushHeader(worker_id=self.worker_id, version=version, reward=float(reward),
+                               loss=float(loss), num_samples=int(num_samples), kind=_KINDS[kind],
+                               tensors=[s.to_proto() for s in specs], env_steps=int(env_steps),
+                               total_bytes=sum(len(v) for v in views))
+        if self._shm_ok and self._stage_in_shm(views):
+            header.shm.name, header.shm.offset, header.shm.length = self._push_segment.name, 0, header.total_bytes
+        return header
+
+    def _stage_in_shm(self, views: list[memoryview]) -> bool:
+        """Copy a push into this client's segment (created or grown as needed)."""
+        total = sum(len(v) for v in views)
+        try:
+            if self._push_segment is None or self._push_segment.size < total:
+                if self._push_segment is not None:
+                    self._push_segment.close()
+                else:
+                    shm.sweep()  # what killed workers of this host left behind
+                self._push_segment = shm.Segment.create("cli", total)
+            pos = 0
+            for v in views:
+                copy_bytes(self._push_segment.view(pos, len(v)), v)
+                pos += len(v)
+            return True
+        except shm.ShmError as e:
+            log.info("cannot stage a push in shared memory (%s): streaming from now on", e)
+            self._shm_ok = False
+            return False
+
+    def _send_push(self, sess: Session, field: str, header: pb.PushHeader, views: list[memoryview]) -> None:
+        sess.send(pb.SessionRequest(**{field: header}))
+        if not header.HasField("shm"):
+            sess.send(*iter_chunks(views, self.chunk_bytes))
+
+    def _push_result(self, r: pb.PushResponse) -> PushResult:
+        return PushResult(r.round, r.next_version, r.duplicate)
 
     def push(self, version: int, tensors: Mapping[str, object], *, reward: float = 0.0, loss: float = 0.0,
              num_samples: int = 0, kind: str = "gradient", env_steps: int = 0) -> PushResult:
@@ -264,26 +476,16 @@ class ParameterServerClient:
             raise RuntimeError("join() first")
         specs = self._join_specs or specs_of(tensors)
         views = payload_views(specs, tensors)
+        meta = dict(reward=reward, loss=loss, num_samples=num_samples, kind=kind, env_steps=env_steps)
+
+        def in_session(sess: Session) -> PushResult:
+            self._send_push(sess, "push", self._header(version, specs, views, **meta), views)
+            return self._push_result(self._answer(sess, "ack"))
 
         def once() -> PushResult:
-            header = pb.PushHeader(worker_id=self.worker_id, version=version, reward=float(reward),
-                                   loss=float(loss), num_samples=int(num_samples), kind=_KINDS[kind],
-                                   tensors=[s.to_proto() for s in specs], env_steps=int(env_steps),
-                                   total_bytes=sum(len(v) for v in views))
-
-            def messages() -> Iterator[pb.PushChunk | memoryview | bytes]:
-                yield pb.PushChunk(header=header)
-                yield from iter_chunks(views, self.chunk_bytes)  # encode_chunk frames them as data chunks
-
-            fut = self._push.future(messages(), timeout=self.push_timeout, metadata=self._metadata)
-            self._inflight.add(fut)
-            try:
-                r = fut.result()
-            except grpc.FutureCancelledError:
-                raise RlpsClientError(grpc.StatusCode.CANCELLED, "the push was cancelled") from None
-            finally:
-                self._inflight.discard(fut)
-            return PushResult(r.round, r.next_version, r.duplicate)
+            if self._open_session() is not None:
+                return self._in_session(in_session, self.push_timeout)
+            return self._unary_push(self._header(version, specs, views, **meta), views)
 
         try:
             return self._call(once, retry_deadline=True)  # the server deduplicates: retries are safe
@@ -291,6 +493,83 @@ class ParameterServerClient:
             if e.code == grpc.StatusCode.FAILED_PRECONDITION:
                 raise StalePushError(e.code, e.details, e.reason) from None
             raise
+
+    def _unary_push(self, header: pb.PushHeader, views: list[memoryview]) -> PushResult:
+        def messages() -> Iterator[pb.PushChunk | memoryview | bytes]:
+            yield pb.PushChunk(header=header)
+            if not header.HasField("shm"):
+                yield from iter_chunks(views, self.chunk_bytes)  # encode_chunk frames them as data chunks
+
+        fut = self._push.future(messages(), timeout=self.push_timeout, metadata=self._metadata)
+        self._inflight.add(fut)
+        try:
+            r = fut.result()
+        except grpc.FutureCancelledError:
+            raise RlpsClientError(grpc.StatusCode.CANCELLED, "the push was cancelled") from None
+        finally:
+            self._inflight.discard(fut)
+        return self._push_result(r)
+
+    def exchange(self, version: int, tensors: Mapping[str, object], *, reward: float = 0.0, loss: float = 0.0,
+                 num_samples: int = 0, kind: str = "gradient", env_steps: int = 0,
+                 timeout: float | None = None) -> Weights:
+        """Push one update for `version` and return the next released weights (one round trip).
+
+        The same as push() then pull(next_version), in one message each way on the
+        session. A stale push raises StalePushError with `weights` set to the latest
+        released weights; safe to retry like push().
+        """
+        if self.worker_id is None:
+            raise RuntimeError("join() first")
+        specs = self._join_specs or specs_of(tensors)
+        views = payload_views(specs, tensors)
+        meta = dict(reward=reward, loss=loss, num_samples=num_samples, kind=kind, env_steps=env_steps)
+        deadline = (timeout if timeout is not None else self.push_timeout + self.pull_timeout)
+        refusal: list[SessionRefused] = []
+
+        def in_session(sess: Session) -> Weights:
+            self._send_push(sess, "exchange", self._header(version, specs, views, **meta), views)
+            try:
+                pushed = self._push_result(self._answer(sess, "ack"))
+            except SessionRefused as e:
+                if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                    self._read_weights_or_error(sess)
+                    raise
+                refusal.append(e)
+                pushed = None
+            w = self._read_weights(sess, self._answer(sess, "weights"))
+            w.pushed = pushed
+            return w
+
+        def once() -> Weights:
+            refusal.clear()
+            if self._open_session() is not None:
+                return self._in_session(in_session, deadline)
+            try:
+                pushed = self._unary_push(self._header(version, specs, views, **meta), views)
+            except grpc.RpcError as e:
+                if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                    raise
+                refusal.append(e)
+                return self._unary_pull(0, self.pull_timeout)
+            w = self._unary_pull(pushed.next_version, self.pull_timeout)
+            w.pushed = pushed
+            return w
+
+        w = self._call(once, retry_deadline=True)
+        if refusal:
+            e = refusal[-1]
+            reason = dict(e.trailing_metadata() or ()).get("rlps-reason", "")
+            err = StalePushError(e.code(), e.details(), reason)
+            err.weights = w
+            raise err
+        return w
+
+    def _read_weights_or_error(self, sess: Session) -> None:
+        """Consume the second answer of a refused exchange (weights or an error)."""
+        msg = sess.recv()
+        if not isinstance(msg, memoryview) and msg.WhichOneof("payload") == "weights":
+            self._read_weights(sess, msg.weights)
 
     def propose_initial(self, tensors: Mapping[str, object]) -> bool:
         """Offer initial weights; True if they became the run's (first writer wins)."""

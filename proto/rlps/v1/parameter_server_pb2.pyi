@@ -58,12 +58,28 @@ class TensorSpec(_message.Message):
     def __init__(self, name: _Optional[str] = ..., dtype: _Optional[_Union[DType, str]] = ..., shape: _Optional[_Iterable[int]] = ..., role: _Optional[_Union[TensorRole, str]] = ...) -> None: ...
 
 class JoinRequest(_message.Message):
-    __slots__ = ("name", "tensors")
+    __slots__ = ("name", "tensors", "shm_probe", "shm_token")
     NAME_FIELD_NUMBER: _ClassVar[int]
     TENSORS_FIELD_NUMBER: _ClassVar[int]
+    SHM_PROBE_FIELD_NUMBER: _ClassVar[int]
+    SHM_TOKEN_FIELD_NUMBER: _ClassVar[int]
     name: str
     tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
-    def __init__(self, name: _Optional[str] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ...) -> None: ...
+    shm_probe: ShmRef
+    shm_token: bytes
+    def __init__(self, name: _Optional[str] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., shm_probe: _Optional[_Union[ShmRef, _Mapping]] = ..., shm_token: _Optional[bytes] = ...) -> None: ...
+
+class ShmRef(_message.Message):
+    __slots__ = ("name", "offset", "length", "sequence")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    OFFSET_FIELD_NUMBER: _ClassVar[int]
+    LENGTH_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    offset: int
+    length: int
+    sequence: int
+    def __init__(self, name: _Optional[str] = ..., offset: _Optional[int] = ..., length: _Optional[int] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class RunSettings(_message.Message):
     __slots__ = ("barrier_size", "min_workers", "barrier_timeout_seconds", "aggregator", "h", "update_kind", "optimizer", "learning_rate", "seed", "mode")
@@ -90,20 +106,22 @@ class RunSettings(_message.Message):
     def __init__(self, barrier_size: _Optional[int] = ..., min_workers: _Optional[int] = ..., barrier_timeout_seconds: _Optional[float] = ..., aggregator: _Optional[str] = ..., h: _Optional[float] = ..., update_kind: _Optional[_Union[UpdateKind, str]] = ..., optimizer: _Optional[str] = ..., learning_rate: _Optional[float] = ..., seed: _Optional[int] = ..., mode: _Optional[str] = ...) -> None: ...
 
 class JoinResponse(_message.Message):
-    __slots__ = ("worker_id", "worker_index", "settings", "tensors", "needs_initial_weights", "version")
+    __slots__ = ("worker_id", "worker_index", "settings", "tensors", "needs_initial_weights", "version", "shm")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     WORKER_INDEX_FIELD_NUMBER: _ClassVar[int]
     SETTINGS_FIELD_NUMBER: _ClassVar[int]
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     NEEDS_INITIAL_WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
+    SHM_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     worker_index: int
     settings: RunSettings
     tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
     needs_initial_weights: bool
     version: int
-    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., needs_initial_weights: _Optional[bool] = ..., version: _Optional[int] = ...) -> None: ...
+    shm: bool
+    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., needs_initial_weights: _Optional[bool] = ..., version: _Optional[int] = ..., shm: _Optional[bool] = ...) -> None: ...
 
 class LeaveRequest(_message.Message):
     __slots__ = ("worker_id",)
@@ -116,7 +134,7 @@ class LeaveResponse(_message.Message):
     def __init__(self) -> None: ...
 
 class PushHeader(_message.Message):
-    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps", "total_bytes")
+    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps", "total_bytes", "shm")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
@@ -126,6 +144,7 @@ class PushHeader(_message.Message):
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SHM_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     version: int
     reward: float
@@ -135,7 +154,8 @@ class PushHeader(_message.Message):
     tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
     env_steps: int
     total_bytes: int
-    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ..., total_bytes: _Optional[int] = ...) -> None: ...
+    shm: ShmRef
+    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ...) -> None: ...
 
 class PushChunk(_message.Message):
     __slots__ = ("header", "data")
@@ -156,22 +176,26 @@ class PushResponse(_message.Message):
     def __init__(self, round: _Optional[int] = ..., next_version: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class PullRequest(_message.Message):
-    __slots__ = ("worker_id", "min_version")
+    __slots__ = ("worker_id", "min_version", "shm")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     MIN_VERSION_FIELD_NUMBER: _ClassVar[int]
+    SHM_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     min_version: int
-    def __init__(self, worker_id: _Optional[str] = ..., min_version: _Optional[int] = ...) -> None: ...
+    shm: bool
+    def __init__(self, worker_id: _Optional[str] = ..., min_version: _Optional[int] = ..., shm: _Optional[bool] = ...) -> None: ...
 
 class PullHeader(_message.Message):
-    __slots__ = ("version", "tensors", "total_bytes")
+    __slots__ = ("version", "tensors", "total_bytes", "shm")
     VERSION_FIELD_NUMBER: _ClassVar[int]
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SHM_FIELD_NUMBER: _ClassVar[int]
     version: int
     tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
     total_bytes: int
-    def __init__(self, version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., total_bytes: _Optional[int] = ...) -> None: ...
+    shm: ShmRef
+    def __init__(self, version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ...) -> None: ...
 
 class PullChunk(_message.Message):
     __slots__ = ("header", "data")
@@ -180,6 +204,40 @@ class PullChunk(_message.Message):
     header: PullHeader
     data: bytes
     def __init__(self, header: _Optional[_Union[PullHeader, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class SessionRequest(_message.Message):
+    __slots__ = ("push", "data", "pull", "exchange")
+    PUSH_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    PULL_FIELD_NUMBER: _ClassVar[int]
+    EXCHANGE_FIELD_NUMBER: _ClassVar[int]
+    push: PushHeader
+    data: bytes
+    pull: PullRequest
+    exchange: PushHeader
+    def __init__(self, push: _Optional[_Union[PushHeader, _Mapping]] = ..., data: _Optional[bytes] = ..., pull: _Optional[_Union[PullRequest, _Mapping]] = ..., exchange: _Optional[_Union[PushHeader, _Mapping]] = ...) -> None: ...
+
+class SessionError(_message.Message):
+    __slots__ = ("code", "message", "reason")
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    code: int
+    message: str
+    reason: str
+    def __init__(self, code: _Optional[int] = ..., message: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class SessionResponse(_message.Message):
+    __slots__ = ("weights", "data", "ack", "error")
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    ACK_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    weights: PullHeader
+    data: bytes
+    ack: PushResponse
+    error: SessionError
+    def __init__(self, weights: _Optional[_Union[PullHeader, _Mapping]] = ..., data: _Optional[bytes] = ..., ack: _Optional[_Union[PushResponse, _Mapping]] = ..., error: _Optional[_Union[SessionError, _Mapping]] = ...) -> None: ...
 
 class StatusRequest(_message.Message):
     __slots__ = ()

@@ -61,6 +61,11 @@ class ParameterServerStub:
                 request_serializer=rlps_dot_v1_dot_parameter__server__pb2.StatusRequest.SerializeToString,
                 response_deserializer=rlps_dot_v1_dot_parameter__server__pb2.StatusResponse.FromString,
                 _registered_method=True)
+        self.Session = channel.stream_stream(
+                '/rlps.v1.ParameterServer/Session',
+                request_serializer=rlps_dot_v1_dot_parameter__server__pb2.SessionRequest.SerializeToString,
+                response_deserializer=rlps_dot_v1_dot_parameter__server__pb2.SessionResponse.FromString,
+                _registered_method=True)
 
 
 class ParameterServerServicer:
@@ -108,6 +113,33 @@ class ParameterServerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Session(self, request_iterator, context):
+        """One long-lived bidirectional stream per worker, the fast path (an addition
+        to v1: every other call stays and means what it meant). A round then costs
+        one message each way instead of two call set-ups. The worker sends, in
+        order, any of:
+        push      a PushHeader with total_bytes declared (required here), then
+        exactly total_bytes of data messages (none when the header
+        names a shared-memory segment). Answered by one `ack` or
+        `error`, with PushGradient's semantics.
+        pull      a PullRequest. Answered by `weights` (a PullHeader, then its
+        data messages unless the header names a shared-memory
+        segment) or one `error`, with PullWeights' semantics.
+        exchange  a push immediately followed by a pull: after the push's `ack`
+        (or `error`) the server sends the weights of the ack's
+        next_version or, when the push was refused, the latest
+        released weights (or an `error` for the pull). Always two
+        answers, so the worker never waits on a version that will not
+        come.
+        Requests are served one at a time, in order; a refusal is an `error`
+        message and the session goes on. Authentication is the call's metadata.
+        Transport failures end the stream: open a new session and retry (pushes
+        are idempotent).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ParameterServerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -135,6 +167,11 @@ def add_ParameterServerServicer_to_server(servicer, server):
                     servicer.GetStatus,
                     request_deserializer=rlps_dot_v1_dot_parameter__server__pb2.StatusRequest.FromString,
                     response_serializer=rlps_dot_v1_dot_parameter__server__pb2.StatusResponse.SerializeToString,
+            ),
+            'Session': grpc.stream_stream_rpc_method_handler(
+                    servicer.Session,
+                    request_deserializer=rlps_dot_v1_dot_parameter__server__pb2.SessionRequest.FromString,
+                    response_serializer=rlps_dot_v1_dot_parameter__server__pb2.SessionResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -274,6 +311,33 @@ class ParameterServer:
             '/rlps.v1.ParameterServer/GetStatus',
             rlps_dot_v1_dot_parameter__server__pb2.StatusRequest.SerializeToString,
             rlps_dot_v1_dot_parameter__server__pb2.StatusResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Session(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/rlps.v1.ParameterServer/Session',
+            rlps_dot_v1_dot_parameter__server__pb2.SessionRequest.SerializeToString,
+            rlps_dot_v1_dot_parameter__server__pb2.SessionResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,0 +1,44 @@
+"""Large array work split across cores: NumPy releases the GIL inside its loops.
+
+Used by the server's folds and merges and by the shared-memory copies of the
+client. Each element is handled by exactly one range, in the same way as one
+plain loop would, so results do not depend on the split.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+import numpy as np
+
+#: Arrays at least this many elements are split across threads (smaller ones are
+#: faster in one call than the hand-off costs).
+PARALLEL_MIN = 1 << 21
+THREADS = max(1, min(4, os.cpu_count() or 1))
+_pool: ThreadPoolExecutor | None = None
+
+
+def ranges(n: int) -> list[tuple[int, int]]:
+    parts = THREADS if n >= PARALLEL_MIN else 1
+    step = max(1, -(-n // parts))
+    return [(i, min(n, i + step)) for i in range(0, n, step)] or [(0, 0)]
+
+
+def parallel(n: int, fn: Callable[[int, int], object]) -> list:
+    """fn(start, stop) over [0, n), in parallel ranges for large n; the results in order."""
+    global _pool
+    parts = ranges(n)
+    if len(parts) == 1:
+        return [fn(*parts[0])]
+    if _pool is None:
+        _pool = ThreadPoolExecutor(THREADS, thread_name_prefix="rlps-par")
+    return list(_pool.map(lambda r: fn(*r), parts))
+
+
+def copy_bytes(dst: memoryview, src: memoryview) -> None:
+    """dst[:] = src for two equally long byte views, on every core for large ones."""
+    d = np.frombuffer(dst, np.uint8)
+    s = np.frombuffer(src, np.uint8)
+    parallel(len(s), lambda lo, hi: np.copyto(d[lo:hi], s[lo:hi]))
