@@ -163,6 +163,7 @@ class ParameterServerCore:
         self._staging_limit = 2
         self._staging_waiters: dict[str, Arrival] = {}
         self._initial_lock = asyncio.Lock()
+        self._accepted_layouts: dict[tuple, list[Spec]] = {}
         self._release_event = asyncio.Event()
         self._timer: asyncio.TimerHandle | None = None
         self._timed_out = False
@@ -266,6 +267,8 @@ class ParameterServerCore:
         for what in ("reward", "loss"):
             if not np.isfinite(getattr(header, what)):
                 raise errors.InvalidUpdate(f"{what} is not finite: {getattr(header, what)}", "non_finite")
+        if header.data:
+            data = _inline(header.data, data)
         if header.kind == pb.INITIAL:
             return await self._push_initial(header, data)
         if header.kind != _KINDS[self.kind]:
@@ -644,6 +647,7 @@ class ParameterServerCore:
     # ------------------------------------------------------------------ layout
     def _set_layout(self, specs: list[Spec]) -> None:
         self.model.set_layout(specs)
+        self._accepted_layouts = {}
         self.sums = RoundSums(specs, weighted=self.rule.scored)
         nbytes = sum(s.nbytes for s in specs)
         self._staging_free = []
@@ -663,7 +667,17 @@ class ParameterServerCore:
         return specs
 
     def _check_push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
-        """The push's specs (in its order), each equal to the run's."""
+        """The push's specs (in its order), each equal to the run's (a layout seen before
+        is looked up: every push of a run names the same tensors)."""
+        key = tuple((t.name, t.dtype, tuple(t.shape), t.role) for t in tensors)
+        specs = self._accepted_layouts.get(key)
+        if specs is None:
+            specs = self._check_new_push_specs(tensors)
+            if len(self._accepted_layouts) < 16:
+                self._accepted_layouts[key] = specs
+        return specs
+
+    def _check_new_push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
         specs = self._parse_specs(tensors)
         layout = {s.name: s for s in self.model.specs or ()}
         got = {s.name for s in specs}
@@ -717,6 +731,13 @@ class ParameterServerCore:
         """Wait for background work (checkpoint writes) to finish."""
         if self._background:
             await asyncio.gather(*list(self._background), return_exceptions=True)
+
+
+async def _inline(payload: bytes, rest: AsyncIterator[bytes]) -> AsyncIterator[bytes]:
+    """The data of a push that carries its bytes in the header (PushHeader.data)."""
+    yield memoryview(payload)
+    async for _ in rest:
+        raise errors.InvalidUpdate("a push with data in its header carries no data chunks", "invalid")
 
 
 def _diff(got: list[Spec], want: list[Spec]) -> str:

@@ -58,6 +58,7 @@ class Model:
         self.tensors: dict[str, torch.Tensor] = {}
         self.optimizer: torch.optim.Optimizer | None = None
         self.version = 0
+        self._nbytes = 0
         self.store = ReleasedStore(use_shm)
         #: Per PARAMETER tensor, the merged update in the tensor's dtype, written in place
         #: by RoundSums.merged_into (float32 for bfloat16 tensors: NumPy has no bfloat16).
@@ -79,13 +80,14 @@ class Model:
 
     @property
     def nbytes(self) -> int:
-        return sum(s.nbytes for s in self.specs or ())
+        return self._nbytes
 
     def parameters(self) -> list[tuple[Spec, torch.Tensor]]:
         return [(s, self.tensors[s.name]) for s in self.specs or () if s.role == pb.PARAMETER]
 
     def set_layout(self, specs: Sequence[Spec]) -> None:
         self.specs = list(specs)
+        self._nbytes = sum(s.nbytes for s in self.specs)
 
     def initialize(self, arrays: Mapping[str, np.ndarray], version: int = 0) -> None:
         """Take the first proposal (or a checkpoint) as the weights of `version`."""

@@ -59,6 +59,20 @@ class Released:
     view: memoryview
     buffer: _Buffer | None = None
     sequence: int = 0
+    _protos: list | None = None
+    _inline: bytes | None = None
+
+    def tensor_protos(self) -> list[pb.TensorSpec]:
+        """The specs as messages, built once per version."""
+        if self._protos is None:
+            self._protos = [s.to_proto() for s in self.specs]
+        return self._protos
+
+    def inline(self) -> bytes:
+        """The payload as bytes for PullHeader.data, copied once per version."""
+        if self._inline is None:
+            self._inline = bytes(self.view)
+        return self._inline
 
     def shm_ref(self) -> pb.ShmRef | None:
         """Where a same-host worker reads this version, if it lives in shared memory."""

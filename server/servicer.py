@@ -20,7 +20,7 @@ from rlps.server.core import ParameterServerCore
 from rlps.server.released import Released
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import DEFAULT_CHUNK_BYTES, chunk_data, chunk_decoder, encode_chunk
+from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, chunk_data, chunk_decoder, encode_chunk
 
 
 def _handled(method: str, streaming_response: bool = False):
@@ -157,11 +157,15 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
     def _weights(self, released: Released, request: pb.PullRequest, message_cls) -> Iterator:
         """A released version as a header plus data chunks, or a header naming its
         shared-memory slot when the worker negotiated shared memory."""
-        header = pb.PullHeader(version=released.version, tensors=[s.to_proto() for s in released.specs],
+        header = pb.PullHeader(version=released.version, tensors=released.tensor_protos(),
                                total_bytes=len(released.view))
         ref = released.shm_ref() if request.shm and self.core.uses_shm(request.worker_id) else None
         if ref is not None:
             header.shm.CopyFrom(ref)
+            yield message_cls(header=header)
+            return
+        if request.inline and len(released.view) <= INLINE_LIMIT:
+            header.data = released.inline()
             yield message_cls(header=header)
             return
         yield message_cls(header=header)
@@ -199,7 +203,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                     if kind == "exchange":
                         after = (ack.ack.next_version if ack.WhichOneof("payload") == "ack" else 0)
                         # The weights come in shared memory when this worker negotiated it.
-                        pull = pb.PullRequest(worker_id=header.worker_id, min_version=after, shm=True)
+                        pull = pb.PullRequest(worker_id=header.worker_id, min_version=after, shm=True, inline=True)
                         async for item in self._session_pull(pull):
                             yield item
                 elif kind == "pull":
@@ -222,7 +226,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
     async def _session_push(self, header: pb.PushHeader, stream) -> pb.SessionResponse:
         """One push inside a session: exactly total_bytes of data follow (none for shared memory)."""
         t0, code = time.monotonic(), grpc.StatusCode.OK
-        expect = 0 if header.HasField("shm") else header.total_bytes
+        expect = 0 if header.HasField("shm") or header.data else header.total_bytes
         got = 0
 
         async def data() -> AsyncIterator[memoryview]:
@@ -235,7 +239,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 yield chunk
 
         try:
-            if not header.HasField("shm") and not header.total_bytes:
+            if not (header.HasField("shm") or header.data or header.total_bytes):
                 raise errors.InvalidUpdate("a push in a session must declare total_bytes", "wrong_length")
             answer = pb.SessionResponse(ack=await self.core.push(header, data()))
         except (errors.StreamCut, errors.HeaderTimeout) as e:

@@ -26,8 +26,8 @@ from rlps.parallel import copy_bytes
 from rlps.session import Session, SessionRefused, Watchdog
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, ROLE_NAMES, Spec, chunk_data, chunk_decoder,
-                       encode_chunk, iter_chunks, payload_views, specs_of, split)
+from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, INLINE_LIMIT, ROLE_NAMES, Spec, chunk_data,
+                       chunk_decoder, encode_chunk, iter_chunks, payload_views, specs_of, split)
 
 log = logging.getLogger("rlps.client")
 T = TypeVar("T")
@@ -347,11 +347,15 @@ class ParameterServerClient:
         return pb.PullRequest(worker_id=self.worker_id or "", min_version=min_version, shm=self._shm_ok)
 
     def _session_pull(self, sess: Session, min_version: int) -> Weights:
-        sess.send(pb.SessionRequest(pull=self._pull_request(min_version)))
+        request = self._pull_request(min_version)
+        request.inline = True
+        sess.send(pb.SessionRequest(pull=request))
         return self._read_weights(sess, self._answer(sess, "weights"))
 
     def _read_weights(self, sess: Session, header: pb.PullHeader) -> Weights:
-        """The weights a header announces: from shared memory, or the data messages after it."""
+        """The weights a header announces: inline, from shared memory, or the data messages after it."""
+        if header.total_bytes and header.data:
+            return self._weights(header, bytearray(header.data))  # writable arrays, like every pull
         if header.HasField("shm"):
             got = self._read_shm(header)
             if got is not None:
@@ -432,13 +436,17 @@ class ParameterServerClient:
         return self._weights(header, buf)
 
     def _header(self, version: int, specs: list[Spec], views: list[memoryview], *, reward: float, loss: float,
-                num_samples: int, kind: str, env_steps: int) -> pb.PushHeader:
+                num_samples: int, kind: str, env_steps: int, session: bool = False) -> pb.PushHeader:
+        """The push's header; on the same host the bytes go to shared memory, and small
+        pushes on a session travel inside it (servers with Session accept both)."""
         header = pb.PushHeader(worker_id=self.worker_id, version=version, reward=float(reward),
                                loss=float(loss), num_samples=int(num_samples), kind=_KINDS[kind],
                                tensors=[s.to_proto() for s in specs], env_steps=int(env_steps),
                                total_bytes=sum(len(v) for v in views))
         if self._shm_ok and self._stage_in_shm(views):
             header.shm.name, header.shm.offset, header.shm.length = self._push_segment.name, 0, header.total_bytes
+        elif session and header.total_bytes <= INLINE_LIMIT:
+            header.data = b"".join(views)
         return header
 
     def _stage_in_shm(self, views: list[memoryview]) -> bool:
@@ -463,7 +471,7 @@ class ParameterServerClient:
 
     def _send_push(self, sess: Session, field: str, header: pb.PushHeader, views: list[memoryview]) -> None:
         sess.send(pb.SessionRequest(**{field: header}))
-        if not header.HasField("shm"):
+        if not (header.HasField("shm") or header.data):
             sess.send(*iter_chunks(views, self.chunk_bytes))
 
     def _push_result(self, r: pb.PushResponse) -> PushResult:
@@ -479,7 +487,7 @@ class ParameterServerClient:
         meta = dict(reward=reward, loss=loss, num_samples=num_samples, kind=kind, env_steps=env_steps)
 
         def in_session(sess: Session) -> PushResult:
-            self._send_push(sess, "push", self._header(version, specs, views, **meta), views)
+            self._send_push(sess, "push", self._header(version, specs, views, **meta, session=True), views)
             return self._push_result(self._answer(sess, "ack"))
 
         def once() -> PushResult:
@@ -528,7 +536,7 @@ class ParameterServerClient:
         refusal: list[SessionRefused] = []
 
         def in_session(sess: Session) -> Weights:
-            self._send_push(sess, "exchange", self._header(version, specs, views, **meta), views)
+            self._send_push(sess, "exchange", self._header(version, specs, views, **meta, session=True), views)
             try:
                 pushed = self._push_result(self._answer(sess, "ack"))
             except SessionRefused as e:

@@ -8,6 +8,8 @@ the server cannot disagree about offsets or dtypes.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Mapping, Sequence
 
@@ -19,6 +21,8 @@ from rlps.v1 import parameter_server_pb2 as pb
 CHUNK_LIMIT: int = pb.CHUNK_LIMIT
 #: Default chunk size: 1-4 MiB chunks stream fastest over gRPC (field notes).
 DEFAULT_CHUNK_BYTES: int = 2 * 1024 * 1024
+#: Payloads up to this size travel inside their header on a Session (one message, not two).
+INLINE_LIMIT: int = 1 << 20
 
 _DTYPES: dict[int, np.dtype] = {
     pb.FLOAT32: np.dtype("<f4"),
@@ -46,11 +50,11 @@ class Spec:
     shape: tuple[int, ...]
     role: int = pb.PARAMETER
 
-    @property
+    @functools.cached_property
     def numel(self) -> int:
-        return int(np.prod(self.shape, dtype=np.int64)) if self.shape else 1
+        return math.prod(self.shape)
 
-    @property
+    @functools.cached_property
     def nbytes(self) -> int:
         return self.numel * _ITEMSIZE[self.dtype]
 

@@ -134,7 +134,7 @@ class LeaveResponse(_message.Message):
     def __init__(self) -> None: ...
 
 class PushHeader(_message.Message):
-    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps", "total_bytes", "shm")
+    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps", "total_bytes", "shm", "data")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
@@ -145,6 +145,7 @@ class PushHeader(_message.Message):
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
     SHM_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     version: int
     reward: float
@@ -155,7 +156,8 @@ class PushHeader(_message.Message):
     env_steps: int
     total_bytes: int
     shm: ShmRef
-    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ...) -> None: ...
+    data: bytes
+    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class PushChunk(_message.Message):
     __slots__ = ("header", "data")
@@ -176,26 +178,30 @@ class PushResponse(_message.Message):
     def __init__(self, round: _Optional[int] = ..., next_version: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class PullRequest(_message.Message):
-    __slots__ = ("worker_id", "min_version", "shm")
+    __slots__ = ("worker_id", "min_version", "shm", "inline")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     MIN_VERSION_FIELD_NUMBER: _ClassVar[int]
     SHM_FIELD_NUMBER: _ClassVar[int]
+    INLINE_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     min_version: int
     shm: bool
-    def __init__(self, worker_id: _Optional[str] = ..., min_version: _Optional[int] = ..., shm: _Optional[bool] = ...) -> None: ...
+    inline: bool
+    def __init__(self, worker_id: _Optional[str] = ..., min_version: _Optional[int] = ..., shm: _Optional[bool] = ..., inline: _Optional[bool] = ...) -> None: ...
 
 class PullHeader(_message.Message):
-    __slots__ = ("version", "tensors", "total_bytes", "shm")
+    __slots__ = ("version", "tensors", "total_bytes", "shm", "data")
     VERSION_FIELD_NUMBER: _ClassVar[int]
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
     SHM_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
     version: int
     tensors: _containers.RepeatedCompositeFieldContainer[TensorSpec]
     total_bytes: int
     shm: ShmRef
-    def __init__(self, version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ...) -> None: ...
+    data: bytes
+    def __init__(self, version: _Optional[int] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class PullChunk(_message.Message):
     __slots__ = ("header", "data")
