@@ -58,6 +58,8 @@ proto: $(STAMP)
 	  --pyi_out=proto proto/rlps/v1/parameter_server.proto
 
 bench: $(STAMP)
+	$(BIN)/pip install --quiet -e '.[bench]'
+	$(BIN)/python bench/bench_round.py
 	$(BIN)/python bench/bench_server.py
 	$(BIN)/python bench/bench_worker.py
 

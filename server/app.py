@@ -126,6 +126,7 @@ class ParameterServer:
         await self.core.drain()
         if self.checkpointer and self.core.model.initialized:
             await asyncio.to_thread(self.checkpointer.save_now, self.core)
+        self.core.close()
         if self.round_log:
             self.round_log.close()
         if self._metrics_http is not None:

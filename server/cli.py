@@ -54,12 +54,18 @@ def add_barrier_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=env_default("seed", 0), help="run seed, handed to every worker")
     g.add_argument("--header-timeout", type=float, default=env_default("header_timeout", 30.0),
                    help="seconds a push stream may take to send its header")
+    g.add_argument("--shm", action=argparse.BooleanOptionalAction, default=env_default("shm", True),
+                   help="offer same-host shared memory to workers whose Join probe finds this server's "
+                        "/dev/shm (default on; falls back to the byte stream by itself)")
+    g.add_argument("--staging-mb", type=float, default=env_default("staging_mb", 64.0),
+                   help="memory for pushes streaming in at once (at least two of them); the rest wait "
+                        "in HTTP/2 flow control")
 
 
 def settings_from(args: argparse.Namespace) -> Settings:
     return Settings(barrier_size=args.workers, min_workers=args.min_workers, barrier_timeout=args.barrier_timeout,
                     aggregator=args.aggregator, h=args.h, optimizer=args.optimizer, lr=args.lr, seed=args.seed,
-                    header_timeout=args.header_timeout)
+                    header_timeout=args.header_timeout, shm=args.shm, staging_bytes=int(args.staging_mb * 2**20))
 
 
 def config_from(args: argparse.Namespace) -> ServerConfig:

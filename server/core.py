@@ -356,7 +356,7 @@ class ParameterServerCore:
                 values = split(specs, self._push_segment(self._member(header.worker_id), header, specs))
                 await self._expect_no_data(data)
                 self._validate(specs, values)
-                self.metrics.push_bytes.inc(sum(s.nbytes for s in specs))
+                self._count_shm_push(specs)
             else:
                 buffer = bytearray(sum(s.nbytes for s in specs))
                 values = await self._receive(specs, data, header.total_bytes, buffer)
@@ -414,7 +414,12 @@ class ParameterServerCore:
     def _validate_and_fold(self, specs: list[Spec], values: dict[str, np.ndarray], score: float) -> None:
         self._validate(specs, values)
         self._fold(specs, values, score)
-        self.metrics.push_bytes.inc(sum(s.nbytes for s in specs))
+        self._count_shm_push(specs)
+
+    def _count_shm_push(self, specs: list[Spec]) -> None:
+        nbytes = sum(s.nbytes for s in specs)
+        self.metrics.push_bytes.inc(nbytes)
+        self.metrics.shm_bytes.labels("push").inc(nbytes)
 
     async def _offload(self, fn, *args):
         """Run numeric work inline for small models (a thread hop costs more), else in a thread."""
@@ -726,6 +731,12 @@ class ParameterServerCore:
             last_round=self.last_round, pushes_in_round=sum(a.folded for a in self.arrivals.values()),
             initialized=self.model.initialized, rounds_completed=self.rounds_completed,
             stragglers_dropped=self.stragglers_dropped)
+
+    def close(self) -> None:
+        """Unmap and remove this server's shared-memory segments."""
+        self.model.store.close()
+        for m in self.members.values():
+            m.segments.close()
 
     async def drain(self) -> None:
         """Wait for background work (checkpoint writes) to finish."""

@@ -39,6 +39,10 @@ class ServerMetrics:
         self.model_version = Gauge("rlps_model_version", "Latest released version.", registry=r)
         self.push_bytes = Counter("rlps_push_bytes_total", "Tensor bytes received in pushes.", registry=r)
         self.pull_bytes = Counter("rlps_pull_bytes_total", "Tensor bytes sent in pulls.", registry=r)
+        self.shm_bytes = Counter(
+            "rlps_shm_bytes_total", "Tensor bytes that went through same-host shared memory instead of the "
+            "byte stream (part of the push and pull totals), by direction.", ["direction"], registry=r)
+        self.sessions_open = Gauge("rlps_sessions_open", "Session streams open.", registry=r)
         self.rejected = Counter(
             "rlps_rejected_requests_total", "Requests refused, by reason.", ["reason"], registry=r)
         self.aggregation_weight = Histogram(

@@ -162,6 +162,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         ref = released.shm_ref() if request.shm and self.core.uses_shm(request.worker_id) else None
         if ref is not None:
             header.shm.CopyFrom(ref)
+            self.metrics.shm_bytes.labels("pull").inc(ref.length)
             yield message_cls(header=header)
             return
         if request.inline and len(released.view) <= INLINE_LIMIT:
@@ -189,6 +190,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             await context.abort(e.code, str(e))
         stream = request_iterator.__aiter__()
         code = grpc.StatusCode.OK
+        self.metrics.sessions_open.inc()
         try:
             while True:
                 try:
@@ -221,6 +223,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             code = grpc.StatusCode.CANCELLED
             raise
         finally:
+            self.metrics.sessions_open.dec()
             self._count("Session", code, t0)
 
     async def _session_push(self, header: pb.PushHeader, stream) -> pb.SessionResponse:
@@ -279,13 +282,21 @@ def _session_error(e: errors.Refused) -> pb.SessionResponse:
     return pb.SessionResponse(error=pb.SessionError(code=e.code.value[0], message=str(e), reason=e.reason))
 
 
-def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server) -> None:
-    """Register the service with the fast chunk codec on the two streaming calls.
+def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server,
+                  methods: dict | None = None) -> None:
+    """Register the service (all of `handlers`, or the given subset of them)."""
+    name = pb.DESCRIPTOR.services_by_name["ParameterServer"].full_name
+    server.add_generic_rpc_handlers(
+        (grpc.method_handlers_generic_handler(name, methods if methods is not None else handlers(servicer)),))
+
+
+def handlers(servicer: ParameterServerServicer) -> dict[str, grpc.RpcMethodHandler]:
+    """The service's methods, with the fast chunk codec on the streaming calls.
 
     Wire-compatible with the generated code: the same method names and message
     encodings, only fewer copies (rlps.wire.encode_chunk / chunk_decoder).
     """
-    handlers = {
+    return {
         "Join": grpc.unary_unary_rpc_method_handler(
             servicer.Join, request_deserializer=pb.JoinRequest.FromString,
             response_serializer=pb.JoinResponse.SerializeToString),
@@ -305,5 +316,3 @@ def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server) ->
             servicer.Session, request_deserializer=chunk_decoder(pb.SessionRequest),
             response_serializer=encode_chunk),
     }
-    name = pb.DESCRIPTOR.services_by_name["ParameterServer"].full_name
-    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(name, handlers),))

@@ -142,8 +142,9 @@ def test_metrics_endpoint(make_server):
     assert samples["rlps_worker_steps_per_second"] > 0
     assert samples["rlps_worker_episode_return_count"] == len(w.returns)
     assert samples["rlps_worker_rollout_seconds_count"] == 1
-    assert samples["rlps_worker_push_seconds_count"] == 2
-    assert samples["rlps_worker_pull_seconds_count"] == 2  # the first pull + one after the first push
+    assert samples["rlps_worker_exchange_seconds_count"] == 1  # push, then the next weights
+    assert samples["rlps_worker_push_seconds_count"] == 1  # the last push waits for nothing
+    assert samples["rlps_worker_pull_seconds_count"] == 1  # the first pull
 
 
 def test_same_seed_same_weights(make_server):

@@ -106,6 +106,12 @@ class WorkerMetrics:
             buckets=SECONDS_BUCKETS,
             registry=r,
         )
+        self.exchange_seconds = Histogram(
+            "rlps_worker_exchange_seconds",
+            "Duration of one exchange: push, wait at the barrier, receive the next weights",
+            buckets=SECONDS_BUCKETS,
+            registry=r,
+        )
         self.pushes = Counter("rlps_worker_pushes", "Pushes accepted by the server", registry=r)
         self.stale_pushes = Counter("rlps_worker_stale_pushes", "Pushes refused as stale", registry=r)
 
@@ -196,6 +202,7 @@ class Worker:
             timeout=cfg.timeout,
             push_timeout=cfg.push_timeout,
             pull_timeout=cfg.pull_timeout,
+            recycle=True,  # pulled weights are copied into the policy at once
         )
         holder["client"] = client
         old = {}
@@ -303,28 +310,47 @@ class Worker:
         return self.exchange(client, policy, norm, w, params, reward, float(np.mean(losses)), len(ro), "parameters")
 
     def exchange(self, client, policy, norm, w, update, reward, loss, samples, kind):
-        """Push one update for w.version, then pull and load the next version.
+        """Push one update for w.version and load the next version, in one exchange.
 
-        A stale push (the round closed without us) pulls the latest instead.
-        Returns the new weights, or None when --max-rounds is reached.
+        A stale push (the round closed without us) loads the latest weights that came
+        with the refusal. Returns the new weights, or None when --max-rounds is reached
+        (that last update is pushed without waiting for the round to close).
         """
-        from rlps.client import StalePushError
+        import grpc
 
+        from rlps.client import RlpsClientError, StalePushError
+
+        tensors = self.with_statistics(update, norm)
+        if self.cfg.max_rounds and self.rounds + 1 >= self.cfg.max_rounds:
+            self.accepted(norm, self.push(client, w.version, tensors, reward, loss, samples, kind))
+            return None
+        t0 = time.perf_counter()
         try:
-            res = self.push(client, w.version, self.with_statistics(update, norm), reward, loss, samples, kind)
+            while True:
+                try:
+                    new = client.exchange(w.version, tensors, reward=float(reward), loss=float(loss),
+                                          num_samples=int(samples), kind=kind, env_steps=int(self.pending_steps))
+                    break
+                except StalePushError:
+                    raise
+                except RlpsClientError as e:
+                    # A deadline at the barrier is not an error of this worker (the run waits
+                    # for someone else): exchange again; the server deduplicates the push.
+                    if e.code != grpc.StatusCode.DEADLINE_EXCEEDED:
+                        raise
+                    self.log(f"still waiting for version {w.version + 1} (barrier)")
         except StalePushError as e:
             self.metrics.stale_pushes.inc()
-            # stale: the round moved on, wait for the next version; from the future or no
-            # weights: the server restarted from an older checkpoint (or none), take the latest.
-            w = self.pull(client, 0 if e.reason in ("future_version", "not_initialized") else w.version + 1)
+            # stale: the round moved on without us; from the future or no weights: the server
+            # restarted from an older checkpoint (or none). Either way go on from the latest.
+            w = e.weights if e.weights is not None else self.pull(client, 0)
             self.load(policy, norm, w.tensors)
             return w
-        self.accepted(norm, res)
-        if self.done():
-            return None
-        w = self.pull(client, max(int(res.next_version), w.version + 1))
-        self.load(policy, norm, w.tensors)
-        return w
+        finally:
+            self.metrics.exchange_seconds.observe(time.perf_counter() - t0)
+        self.accepted(norm, new.pushed)
+        self.load(policy, norm, new.tensors)
+        return new
 
     # ----------------------------------------------------------------- calls
 

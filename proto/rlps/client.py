@@ -122,6 +122,7 @@ class ParameterServerClient:
         self.use_shm = shm and os.environ.get("RLPS_SHM", "1") not in ("0", "false", "off")
         self.recycle = recycle
         self._session: Session | None = None
+        self._fell_back = False
         self._watchdog: Watchdog | None = None
         self._shm_ok = False
         self._push_segment: "shm.Segment | None" = None
@@ -228,7 +229,7 @@ class ParameterServerClient:
             self._drop_session()
             if e.code() == grpc.StatusCode.UNIMPLEMENTED:  # an older server: plain calls from now on
                 log.info("server has no Session call: using PushGradient/PullWeights")
-                self.use_session = False
+                self.use_session, self._fell_back = False, True
             raise
         finally:
             sess.disarm()
@@ -263,6 +264,9 @@ class ParameterServerClient:
                 return fn()
             except grpc.RpcError as e:
                 code = e.code()
+                if code == grpc.StatusCode.UNIMPLEMENTED and self._fell_back:
+                    self._fell_back = False  # the same call again, on the plain RPCs
+                    continue
                 retryable = code == grpc.StatusCode.UNAVAILABLE or (
                     retry_deadline and code == grpc.StatusCode.DEADLINE_EXCEEDED)
                 if retryable and attempt < self.retries:
@@ -525,7 +529,9 @@ class ParameterServerClient:
 
         The same as push() then pull(next_version), in one message each way on the
         session. A stale push raises StalePushError with `weights` set to the latest
-        released weights; safe to retry like push().
+        released weights. `timeout` (default push_timeout + pull_timeout) bounds the
+        whole call; after DEADLINE_EXCEEDED it is safe to call again (the server
+        deduplicates the push).
         """
         if self.worker_id is None:
             raise RuntimeError("join() first")
@@ -564,7 +570,8 @@ class ParameterServerClient:
             w.pushed = pushed
             return w
 
-        w = self._call(once, retry_deadline=True)
+        # Not retried on DEADLINE_EXCEEDED: the deadline bounds the wait at the barrier too.
+        w = self._call(once)
         if refusal:
             e = refusal[-1]
             reason = dict(e.trailing_metadata() or ()).get("rlps-reason", "")

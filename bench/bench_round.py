@@ -1,0 +1,828 @@
+"""Round benchmark (issue 8): one synchronous round of k workers, rlps next to Ray and gloo.
+
+    .venv/bin/python bench/bench_round.py                  # full grid, ~15 min
+    .venv/bin/python bench/bench_round.py --quick          # 9k and 750k, k = 2 and 4, ~2 min
+    .venv/bin/python bench/bench_round.py --sizes 9k,10M --workers 2,8 --rounds 20 \
+        --systems rlps,ray --out /tmp/round.jsonl
+
+Run it on an otherwise idle machine: every system shares the same cores (this
+machine has 2), so anything else running shows up in the numbers. The load
+average is printed at the start and with every table.
+
+What one round is, for every system (no compute anywhere: the gradients are
+precomputed, float32, P parameters, k workers):
+
+* **rlps** (one row per client variant): ``rlps server --aggregator sum
+  --optimizer sgd --workers k`` in its own process (as in production) and k
+  worker *processes* (multiprocessing, spawn), each with the public
+  ``rlps.ParameterServerClient``. A worker joins, pulls version 0, then per round
+  pushes its gradient for version v and receives the weights of v + 1: with
+  ``client.exchange(v, grad, ...)`` when the client has it, else ``push`` then
+  ``pull(v + 1)``. When the client's constructor accepts ``shm`` (same-host shared
+  memory), two variants are measured, "tcp" (``shm=False``) and "shm"
+  (``shm=True``); with an older client, one variant "default". ``--session
+  on|off`` passes ``session=`` too when the constructor accepts it (default:
+  the client's own default), ``--client-kwargs JSON`` any other keyword (e.g.
+  ``{"recycle": true}``). Shared-memory segments that rlps processes leave in
+  /dev/shm after they exit are removed and counted (a note says so). The
+  9k/45k/750k sizes use the layout of the worker's small/medium/large
+  actor-critic on LunarLander-v3 continuous (13, 21 and 29 tensors); 10M and
+  100M are one tensor "w".
+* **ray**: the synchronous parameter server of Ray's parameter-server example
+  on a local ``ray.init(num_cpus=k + 2)``: a ParameterServer actor holding the
+  weights as NumPy float32 arrays whose ``apply_gradients(*grads)`` sums and
+  takes an SGD step, k DataWorker actors whose ``compute_gradients(weights)``
+  returns the precomputed gradient; per round
+  ``grads = [w.compute_gradients.remote(current) for w in workers];
+  current = ps.apply_gradients.remote(*grads)`` and ``ray.get(current)``.
+  Ray moves the arrays through its shared-memory object store.
+* **gloo**: ``torch.distributed`` all-reduce (backend gloo, file:// rendezvous)
+  of one P-float32 tensor across k processes, per round one ``all_reduce``.
+  This is communication only (each rank would then step its own optimizer).
+* **tcp** (the byte bound): loopback TCP moving the bytes of one round one way,
+  2·k·P·4 bytes (2k messages of P·4 bytes: k pushes and k pulls, sendall from
+  one thread into recv_into of a preallocated buffer in another). Its time is
+  the byte bound of a round; the one-way rate (GB/s) is reported with it, and a
+  round trip (send P·4 bytes, receive P·4 bytes back).
+
+Per-round duration (the same definition for every system): with done_i[v] the
+time (CLOCK_MONOTONIC, comparable across processes) at which worker i holds the
+result of round v, the duration of round v is max_i done_i[v] − max_i done_i[v−1],
+release to release as seen by the slowest worker. For Ray there is one observer,
+the driver (done[v] = when ``ray.get`` of round v's weights returns). The first
+``warm-up`` rounds are not counted; the median and p90 (linear interpolation)
+of the following rounds are reported, in ms.
+
+Memory: a cell whose estimated peak (calibrated on this machine, see
+``estimate_bytes``) exceeds the budget (default 85 % of MemAvailable at that
+moment, less 1 GB; ``--mem-budget-gb``) is skipped and printed as "—". The
+measured peak (drop of MemAvailable during the cell) is in the JSON.
+
+Output: one table per P (printed when its last k is done), and JSON lines, one
+record per (system, variant, P, k) with median_ms, p90_ms, rounds and the TCP
+figures, written to ``--out`` (default bench/results/round.jsonl, overwritten
+at the start, appended to as cells finish).
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+# Keep this module's top level light: spawned workers import it again.
+
+SIZES = {"9k": 9_669, "45k": 44_609, "750k": 748_277, "10M": 10_000_000, "100M": 100_000_000}
+PAPER_NETS = {9_669: (64, 64), 44_609: (84,) * 4, 748_277: (272,) * 6}  # worker/nets.py NET_SIZES
+OBS, ACT = 8, 2  # LunarLander-v3 continuous, where the paper's counts hold
+GB = 1e9
+LR = 1e-3
+SYSTEMS = ("tcp", "rlps", "ray", "gloo")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# ----------------------------------------------------------------------------- helpers
+def layout(p: int) -> list[tuple[str, tuple[int, ...]]]:
+    """Tensor names and shapes of a P-parameter model."""
+    if p not in PAPER_NETS:
+        return [("w", (p,))]
+    out = []
+    for head, n_out in (("actor", ACT), ("critic", 1)):
+        sizes = [OBS, *PAPER_NETS[p], n_out]
+        for j, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            out += [(f"{head}.{2 * j}.weight", (b, a)), (f"{head}.{2 * j}.bias", (b,))]
+    out.append(("log_std", (ACT,)))
+    assert sum(math.prod(s) for _, s in out) == p, p
+    return out
+
+
+def tensors(p: int, value: float) -> dict[str, np.ndarray]:
+    if value == 0.0:
+        return {n: np.zeros(s, np.float32) for n, s in layout(p)}
+    return {n: np.full(s, value, np.float32) for n, s in layout(p)}
+
+
+def size_name(p: int) -> str:
+    for k, v in SIZES.items():
+        if v == p:
+            return k
+    return f"{p:,}"
+
+
+def parse_size(s: str) -> int:
+    s = s.strip()
+    return SIZES[s] if s in SIZES else int(s.replace("_", ""))
+
+
+def mem_available() -> int:
+    with open("/proc/meminfo") as f:
+        for line in f:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def shm_free() -> int:
+    try:
+        return shutil.disk_usage("/dev/shm").free
+    except OSError:
+        return 0
+
+
+def peak_rss_bytes(pid: int | str = "self") -> int:
+    """VmHWM of a process (getrusage's ru_maxrss survives exec, so a spawned child would report its parent's)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loadavg() -> str:
+    try:
+        return " ".join(open("/proc/loadavg").read().split()[:3])
+    except OSError:
+        return "?"
+
+
+class MemWatch:
+    """Samples MemAvailable in a thread; .peak is the largest drop since start."""
+
+    def __init__(self, every: float = 0.05):
+        self.base = mem_available()
+        self.low = self.base
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, args=(every,), daemon=True)
+        self._t.start()
+
+    def _run(self, every: float) -> None:
+        while not self._stop.wait(every):
+            self.low = min(self.low, mem_available())
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._t.join(2)
+        self.low = min(self.low, mem_available())
+        return max(0, self.base - self.low) / GB
+
+
+SHM_DIR = os.environ.get("RLPS_SHM_DIR", "/dev/shm")
+SHM_LEFT: list[int] = []  # segments removed after each rlps cell that left some
+
+
+def remove_shm_left_by(pids: set[int]) -> list[str]:
+    """Unlink rlps shared-memory segments (rlps-<kind>-<host>-<pid>-<hex>) whose owner is one of
+    our processes and has exited; returns their names (a clean shutdown leaves none)."""
+    import re
+
+    left = []
+    try:
+        names = os.listdir(SHM_DIR)
+    except OSError:
+        return left
+    for name in names:
+        m = re.match(r"^rlps-[a-z]+-.+-(\d+)-[0-9a-f]+$", name)
+        if not m or int(m.group(1)) not in pids or os.path.exists(f"/proc/{m.group(1)}"):
+            continue
+        try:
+            os.unlink(os.path.join(SHM_DIR, name))
+            left.append(name)
+        except OSError:
+            pass
+    return left
+
+
+def stop_processes(procs) -> None:
+    """Terminate (then kill) the given multiprocessing children, by their handles."""
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(5)
+        if p.is_alive():
+            p.kill()
+            p.join(5)
+
+
+def round_durations(done: list[list[float]], warm: int) -> list[float]:
+    """Release to release as seen by the slowest worker, rounds warm.. (ms)."""
+    n = min(len(d) for d in done)
+    last = [max(d[v] for d in done) for v in range(n)]
+    return [(last[v] - last[v - 1]) * 1000 for v in range(max(warm, 1), n)]
+
+
+def summarize(cell: "Cell", ms: list[float]) -> None:
+    cell.median_ms, cell.p90_ms = float(np.median(ms)), float(np.percentile(ms, 90))
+    cell.extra["durations_ms"] = [round(x, 3) for x in ms]
+
+
+@dataclass
+class Cell:
+    system: str
+    variant: str
+    p: int
+    k: int
+    status: str = "ok"  # ok | skipped | error
+    median_ms: float = float("nan")
+    p90_ms: float = float("nan")
+    rounds: int = 0
+    warmup: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return self.system if self.variant in ("", "default") else f"{self.system} {self.variant}"
+
+
+# ----------------------------------------------------------------------------- memory
+def estimate_bytes(system: str, variant: str, p: int, k: int) -> float:
+    """Peak memory of one cell (B = P·4 bytes), calibrated on this machine (VmHWM at 10M).
+
+    rlps: the server peaks at ~10 B over ~0.35 GB at 100M (float64 sums and
+    conversions, a staging buffer, the published snapshot; gRPC buffers weigh more
+    at 10M), a worker at ~2.8 B over ~60 MB (its gradient, the weights it
+    receives, chunks in flight); both rounded up here (measured drops of
+    MemAvailable at 100M: tcp 4.9/6.8 GB, shm 3.5/5.6 GB for k = 2/4). ray: k
+    gradients in the workers' heaps, up to two rounds of objects in the store,
+    the PS's weights and sum, ~150 MB per Ray process. gloo: per rank torch
+    (~0.3 GB) and ~3 B.
+    """
+    b = 4.0 * p
+    if system == "rlps":
+        return 0.6 * GB + 11 * b + k * (0.1 * GB + 3 * b)
+    if system == "ray":
+        return (3 * k + 6) * b + (k + 3) * 0.15 * GB + 0.5 * GB
+    if system == "gloo":
+        return k * (3 * b + 0.3 * GB)
+    return 2 * b
+
+
+# ----------------------------------------------------------------------------- tcp
+def tcp_bound(p: int, k: int, min_seconds: float = 0.3, max_reps: int = 200) -> dict:
+    """One round's bytes one way (2k messages of P·4 bytes) and a P·4-byte round trip, loopback."""
+    nbytes = 4 * p
+    count = 2 * k
+    payload = np.ones(nbytes, np.uint8)
+    pview = memoryview(payload).cast("B")
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    srv.settimeout(30)
+    errors: list[BaseException] = []
+
+    def recv_exact(conn, view, n):
+        got = 0
+        while got < n:
+            r = conn.recv_into(view[got:], min(4 << 20, n - got))
+            if r == 0:
+                raise ConnectionError("peer closed")
+            got += r
+
+    def receiver():
+        try:
+            conn, _ = srv.accept()
+            conn.settimeout(120)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            buf = np.empty(nbytes, np.uint8)
+            view = memoryview(buf).cast("B")
+            while True:
+                op = conn.recv(1)
+                if not op or op == b"q":
+                    break
+                if op == b"o":  # one way: count messages, then an ack
+                    for _ in range(count):
+                        recv_exact(conn, view, nbytes)
+                    conn.sendall(b"k")
+                elif op == b"r":  # round trip: one message in, the same bytes back
+                    recv_exact(conn, view, nbytes)
+                    conn.sendall(view)
+            conn.close()
+        except BaseException as e:  # noqa: BLE001 - reported by the caller
+            errors.append(e)
+
+    t = threading.Thread(target=receiver, daemon=True)
+    t.start()
+    c = socket.create_connection(srv.getsockname(), timeout=120)
+    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # as gRPC does; else delayed ACKs add 40 ms
+    back = np.empty(nbytes, np.uint8)
+    bview = memoryview(back).cast("B")
+    try:
+        def measure(op: bytes) -> list[float]:
+            times: list[float] = []
+            t_end = time.perf_counter() + min_seconds
+            while len(times) < 3 or (time.perf_counter() < t_end and len(times) < max_reps):
+                t0 = time.perf_counter()
+                c.sendall(op)
+                if op == b"o":
+                    for _ in range(count):
+                        c.sendall(pview)
+                    c.recv(1)
+                else:
+                    c.sendall(pview)
+                    recv_exact(c, bview, nbytes)
+                times.append(time.perf_counter() - t0)
+            return times
+
+        measure(b"o")  # warm the connection
+        one = float(np.median(measure(b"o")))
+        rt = float(np.median(measure(b"r")))
+        c.sendall(b"q")
+    finally:
+        c.close()
+        t.join(10)
+        srv.close()
+    if errors:
+        raise errors[0]
+    return {"byte_bound_ms": one * 1000, "tcp_oneway_gbps": count * nbytes / one / GB,
+            "tcp_roundtrip_ms": rt * 1000, "round_bytes": count * nbytes}
+
+
+# ----------------------------------------------------------------------------- rlps
+class Server:
+    """`rlps server` in its own process; ready once it prints its first line (bounded wait)."""
+
+    def __init__(self, workers: int, aggregator: str = "sum", optimizer: str = "sgd",
+                 barrier_timeout: float = 3600, ready_timeout: float = 60):
+        self.port = free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self._err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "rlps.cli", "server", "--host", "127.0.0.1", "--port", str(self.port),
+             "--metrics-port", "0", "--workers", str(workers), "--aggregator", aggregator,
+             "--optimizer", optimizer, "--lr", str(LR), "--barrier-timeout", str(barrier_timeout)],
+            stdout=subprocess.PIPE, stderr=self._err, text=True)
+        ready = threading.Event()
+
+        def drain():  # first line = ready; keep reading so that a full pipe never blocks the server
+            for i, _ in enumerate(self.proc.stdout):
+                if i == 0:
+                    ready.set()
+            ready.set()
+
+        threading.Thread(target=drain, daemon=True).start()
+        if not ready.wait(ready_timeout) or self.proc.poll() is not None:
+            err = self.stderr_tail()
+            self.close()
+            raise RuntimeError(f"rlps server did not start: {err}")
+
+    def stderr_tail(self, n: int = 2000) -> str:
+        try:
+            self._err.seek(0)
+            return self._err.read()[-n:]
+        except (OSError, ValueError):
+            return ""
+
+    def peak_rss(self) -> int:
+        return peak_rss_bytes(self.proc.pid)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._err.close()
+
+
+def client_variants(session: str, extra: dict) -> list[tuple[str, dict]]:
+    from rlps import ParameterServerClient
+
+    params = inspect.signature(ParameterServerClient.__init__).parameters
+    base = dict(extra)
+    if session != "default" and "session" in params:
+        base["session"] = session == "on"
+    if "shm" in params:
+        return [("tcp", {**base, "shm": False}), ("shm", {**base, "shm": True})]
+    return [("default", base)]
+
+
+def _rlps_worker(address: str, i: int, p: int, total: int, kwargs: dict, out, go, wait_s: float) -> None:
+    try:
+        from rlps import ParameterServerClient
+
+        grad = tensors(p, 1e-4 * (i + 1))
+        c = ParameterServerClient(address, name=f"bench-{i}", **kwargs)
+        exchange = getattr(c, "exchange", None)
+        init = tensors(p, 0.0)
+        info = c.join(init)
+        if i == 0 and info.needs_initial_weights:
+            c.propose_initial(init)
+        del init
+        v = c.pull(0).version
+        out.put(("ready", i, exchange is not None))
+        if not go.wait(wait_s):
+            raise TimeoutError("no start signal")
+        start, done = [], []
+        for _ in range(total):
+            t0 = time.monotonic()
+            if exchange is not None:
+                w = exchange(v, grad, reward=1.0, loss=1.0, num_samples=1, kind="gradient", env_steps=0)
+            else:
+                c.push(v, grad, reward=1.0, loss=1.0, num_samples=1)
+                w = c.pull(v + 1)
+            t1 = time.monotonic()
+            if w.version != v + 1:
+                raise RuntimeError(f"worker {i}: pushed for {v}, got version {w.version}")
+            v = w.version
+            w = None  # noqa: F841 - hold only one copy of the weights
+            start.append(t0)
+            done.append(t1)
+        out.put(("done", i, start, done, peak_rss_bytes()))
+        try:
+            c.leave()
+        finally:
+            c.close()
+    except BaseException:  # noqa: BLE001 - reported to the harness
+        out.put(("error", i, traceback.format_exc()))
+
+
+def collect(out, procs, want: str, n: int, deadline: float) -> list[tuple]:
+    """n messages of kind `want` from out before the deadline; an error message or a dead child fails."""
+    got = []
+    while len(got) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"waited too long for {want} ({len(got)}/{n})")
+        try:
+            msg = out.get(timeout=min(left, 1.0))
+        except queue.Empty:
+            dead = [q for q in procs if q.exitcode not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"a child exited with code {dead[0].exitcode}") from None
+            continue
+        if msg[0] == "error":
+            raise RuntimeError(f"worker {msg[1]} failed:\n{msg[2]}")
+        if msg[0] == want:
+            got.append(msg)
+    return got
+
+
+def run_rlps(cell: Cell, kwargs: dict, timeout: float) -> None:
+    ctx = mp.get_context("spawn")
+    server = Server(cell.k)
+    procs = []
+    try:
+        out, go = ctx.Queue(), ctx.Event()
+        total = cell.warmup + cell.rounds
+        procs = [ctx.Process(target=_rlps_worker, args=(server.address, i, cell.p, total, kwargs, out, go, timeout),
+                             daemon=True) for i in range(cell.k)]
+        for q in procs:
+            q.start()
+        deadline = time.monotonic() + timeout
+        ready = collect(out, procs, "ready", cell.k, deadline)
+        go.set()
+        done = collect(out, procs, "done", cell.k, deadline)
+        for q in procs:
+            q.join(max(1.0, min(30.0, deadline - time.monotonic())))
+        summarize(cell, round_durations([m[3] for m in done], cell.warmup))
+        cell.extra.update(client_kwargs=kwargs, uses_exchange=all(m[2] for m in ready),
+                          server_peak_rss_gb=server.peak_rss() / GB,
+                          worker_peak_rss_gb=max(m[4] for m in done) / GB)
+    except BaseException as e:
+        tail = server.stderr_tail(1500)
+        raise RuntimeError(f"{e}\n-- server stderr (tail):\n{tail}" if tail else str(e)) from e
+    finally:
+        stop_processes(procs)
+        server.close()
+        left = remove_shm_left_by({server.proc.pid, *(q.pid for q in procs if q.pid)})
+        if left:
+            cell.extra["shm_segments_left"] = len(left)
+            if not SHM_LEFT:
+                print(f"  note: {len(left)} shared-memory segment(s) left in {SHM_DIR} after the rlps processes "
+                      f"exited ({', '.join(left[:3])}{', ...' if len(left) > 3 else ''}); removed (further "
+                      "ones are only counted)", flush=True)
+            SHM_LEFT.append(len(left))
+
+
+# ----------------------------------------------------------------------------- ray
+def run_ray(cell: Cell, timeout: float) -> None:
+    import logging
+
+    import ray
+
+    p, k = cell.p, cell.k
+    b = 4 * p
+    store = int(max(1 * GB, min(0.6 * shm_free(), (2 * k + 4) * b + 0.5 * GB)))
+    ray.init(num_cpus=k + 2, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+             object_store_memory=store)
+    try:
+        spec = layout(p)
+
+        @ray.remote
+        class ParameterServer:
+            def __init__(self, spec, lr):
+                self.weights = {n: np.zeros(s, np.float32) for n, s in spec}
+                self.lr = np.float32(lr)
+
+            def apply_gradients(self, *gradients):
+                for n, w in self.weights.items():
+                    acc = gradients[0][n].copy()
+                    for g in gradients[1:]:
+                        acc += g[n]
+                    acc *= self.lr
+                    w -= acc
+                return self.weights
+
+            def get_weights(self):
+                return self.weights
+
+        @ray.remote
+        class DataWorker:
+            def __init__(self, spec, value):
+                self.gradient = {n: np.full(s, value, np.float32) for n, s in spec}
+
+            def compute_gradients(self, weights):
+                return self.gradient
+
+        ps = ParameterServer.remote(spec, LR)
+        workers = [DataWorker.remote(spec, 1e-4 * (i + 1)) for i in range(k)]
+        deadline = time.monotonic() + timeout
+        current = ps.get_weights.remote()
+        ray.get([current, *[w.__ray_ready__.remote() for w in workers]], timeout=timeout)
+        done = []
+        for _ in range(cell.warmup + cell.rounds):
+            grads = [w.compute_gradients.remote(current) for w in workers]
+            current = ps.apply_gradients.remote(*grads)
+            ray.get(current, timeout=max(1.0, deadline - time.monotonic()))
+            done.append(time.monotonic())
+        summarize(cell, round_durations([done], cell.warmup))
+        cell.extra.update(object_store_gb=store / GB, ray_version=ray.__version__)
+        del current, grads
+    finally:
+        ray.shutdown()
+
+
+# ----------------------------------------------------------------------------- gloo
+def _gloo_worker(init_file: str, rank: int, k: int, p: int, total: int, out, timeout_s: float) -> None:
+    try:
+        os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
+        from datetime import timedelta
+
+        import torch
+        import torch.distributed as dist
+
+        torch.set_num_threads(1)
+        dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=k,
+                                timeout=timedelta(seconds=timeout_s))
+        t = torch.zeros(p, dtype=torch.float32)  # zeros: the sums stay finite however many rounds
+        dist.barrier()
+        done = []
+        for _ in range(total):
+            dist.all_reduce(t)
+            done.append(time.monotonic())
+        out.put(("done", rank, None, done, peak_rss_bytes()))
+        dist.destroy_process_group()
+    except BaseException:  # noqa: BLE001 - reported to the harness
+        out.put(("error", rank, traceback.format_exc()))
+
+
+def run_gloo(cell: Cell, timeout: float) -> None:
+    ctx = mp.get_context("spawn")
+    tmp = tempfile.mkdtemp(prefix="bench-round-gloo-")
+    procs = []
+    try:
+        out = ctx.Queue()
+        init = os.path.join(tmp, "rendezvous")
+        total = cell.warmup + cell.rounds
+        procs = [ctx.Process(target=_gloo_worker, args=(init, r, cell.k, cell.p, total, out, timeout), daemon=True)
+                 for r in range(cell.k)]
+        for q in procs:
+            q.start()
+        done = collect(out, procs, "done", cell.k, time.monotonic() + timeout)
+        for q in procs:
+            q.join(30)
+        summarize(cell, round_durations([m[3] for m in done], cell.warmup))
+        cell.extra.update(worker_peak_rss_gb=max(m[4] for m in done) / GB)
+    finally:
+        stop_processes(procs)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- driver
+def default_rounds(p: int) -> tuple[int, int]:
+    """(warm-up, measured) rounds for P."""
+    if p <= 1_000_000:
+        return 5, 50
+    if p <= 20_000_000:
+        return 2, 10
+    return 1, 5
+
+
+def cell_timeout(p: int, k: int, total: int) -> float:
+    """Generous: 100 MB/s for a round's bytes, at least 1 s a round, plus start-up."""
+    return 120 + total * max(1.0, 2 * k * 4 * p / (0.1 * GB))
+
+
+def fmt(c: Cell | None) -> str:
+    if c is None:
+        return ""
+    if c.status == "skipped":
+        return "—"
+    if c.status == "error":
+        return "error"
+    return f"{c.median_ms:.2f}/{c.p90_ms:.2f}" if c.median_ms < 100 else f"{c.median_ms:.0f}/{c.p90_ms:.0f}"
+
+
+def ratio(a: Cell | None, b: Cell | None) -> str:
+    if a is None or b is None or a.status != "ok" or b.status != "ok" or not b.median_ms > 0:
+        return "—" if (a and b) else ""
+    return f"{a.median_ms / b.median_ms:.2f}x"
+
+
+def print_table(p: int, ks: list[int], cells: dict, labels: list[str], rlps_labels: list[str], tcp: dict,
+                systems: list[str]) -> None:
+    print(f"\n== P = {p:,} ({size_name(p)}, {4 * p / 1e6:.2f} MB float32)   load average {loadavg()}")
+    print("   per round, median/p90 ms; ratios of medians")
+    has_tcp, has_ray = "tcp" in systems, "ray" in systems
+    cols = ["k", *labels, *(["TCP bound", "TCP GB/s", "RTT ms"] if has_tcp else [])]
+    for lab in rlps_labels:
+        short = lab.removeprefix("rlps ")
+        cols += [*([f"{short}÷ray"] if has_ray else []), *([f"{short}÷bound"] if has_tcp else [])]
+    rows = []
+    for k in ks:
+        t = tcp.get(k)
+        row = [str(k), *[fmt(cells.get((lab, k))) for lab in labels]]
+        if t and t.status == "ok":
+            row += [f"{t.median_ms:.3g}", f"{t.extra['tcp_oneway_gbps']:.2f}", f"{t.extra['tcp_roundtrip_ms']:.3g}"]
+        elif has_tcp:
+            row += [fmt(t), "", ""]
+        for lab in rlps_labels:
+            if has_ray:
+                row.append(ratio(cells.get((lab, k)), cells.get(("ray", k))))
+            if has_tcp:
+                row.append(ratio(cells.get((lab, k)), t))
+        rows.append(row)
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
+    print("  " + "  ".join(c.rjust(w) for c, w in zip(cols, widths)))
+    for r in rows:
+        print("  " + "  ".join(c.rjust(w) for c, w in zip(r, widths)))
+    sys.stdout.flush()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", help=f"parameter counts: names {','.join(SIZES)} or integers (default: all)")
+    ap.add_argument("--workers", help="worker counts (default 2,4,8)")
+    ap.add_argument("--rounds", type=int, help="measured rounds per cell (default: 50 up to 1M parameters, "
+                                               "10 up to 20M, 5 above)")
+    ap.add_argument("--warmup", type=int, help="warm-up rounds, not counted (default 5 / 2 / 1)")
+    ap.add_argument("--systems", default=",".join(SYSTEMS), help="subset of tcp,rlps,ray,gloo")
+    ap.add_argument("--session", choices=("default", "on", "off"), default="default",
+                    help="pass session= to the rlps client when it accepts it (default: its own default)")
+    ap.add_argument("--client-kwargs", type=json.loads, default={}, metavar="JSON",
+                    help='more keyword arguments for every rlps client, e.g. \'{"recycle": true}\'')
+    ap.add_argument("--quick", action="store_true", help="9k and 750k, k = 2,4, 20 rounds (~2 min)")
+    ap.add_argument("--mem-budget-gb", type=float, help="skip cells estimated above this (default: 85%% of "
+                                                        "MemAvailable less 1 GB, at each cell)")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "round.jsonl"), help="JSON lines file")
+    a = ap.parse_args()
+
+    sizes = [parse_size(s) for s in (a.sizes or ("9k,750k" if a.quick else ",".join(SIZES))).split(",")]
+    ks = [int(s) for s in (a.workers or ("2,4" if a.quick else "2,4,8")).split(",")]
+    systems = [s.strip() for s in a.systems.split(",") if s.strip()]
+    bad = set(systems) - set(SYSTEMS)
+    if bad:
+        ap.error(f"unknown systems {sorted(bad)}")
+    variants = client_variants(a.session, a.client_kwargs) if "rlps" in systems else []
+    rlps_labels = [f"rlps {v}" if v != "default" else "rlps" for v, _ in variants]
+    labels = [*rlps_labels, *(["ray"] if "ray" in systems else []), *(["gloo"] if "gloo" in systems else [])]
+
+    cmd = shlex.join([os.path.relpath(sys.executable), *sys.argv])
+    print(f"$ {cmd}")
+    print(f"# {time.strftime('%Y-%m-%d %H:%M:%S')}  cores {os.cpu_count()}  MemAvailable "
+          f"{mem_available() / GB:.1f} GB  /dev/shm free {shm_free() / GB:.1f} GB  load average {loadavg()}")
+    import rlps
+    from rlps import ParameterServerClient
+    src = Path(rlps.__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "-C", str(src), "describe", "--always", "--dirty"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        head = ""
+    print(f"# rlps from {src}" + (f" (git {head})" if head else ""))
+    print(f"# rlps client: exchange={'yes' if hasattr(ParameterServerClient, 'exchange') else 'no (push + pull)'}"
+          f", variants {', '.join(f'{v} {kw}' for v, kw in variants) or '-'}")
+    if float(loadavg().split()[0] if loadavg() != "?" else 0) > 0.5:
+        print("# note: the machine is not idle (load average > 0.5): the numbers are only indicative")
+    sys.stdout.flush()
+
+    out_path = Path(a.out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_file = open(out_path, "w")
+    started = time.monotonic()
+
+    def record(c: Cell, tcp: Cell | None) -> None:
+        rec = {"system": c.system, "variant": c.variant, "P": c.p, "k": c.k, "status": c.status,
+               "median_ms": c.median_ms if c.status == "ok" else None,
+               "p90_ms": c.p90_ms if c.status == "ok" else None,
+               "rounds": c.rounds, "warmup": c.warmup}
+        if tcp is not None and tcp.status == "ok":
+            rec.update({x: tcp.extra[x] for x in ("byte_bound_ms", "tcp_oneway_gbps", "tcp_roundtrip_ms",
+                                                  "round_bytes")})
+        rec.update(c.extra)
+        rec.update(time=time.strftime("%Y-%m-%dT%H:%M:%S"), cmd=cmd)
+        out_file.write(json.dumps(rec) + "\n")
+        out_file.flush()
+
+    def run(c: Cell, fn) -> Cell:
+        est = estimate_bytes(c.system, c.variant, c.p, c.k)
+        budget = a.mem_budget_gb * GB if a.mem_budget_gb else 0.85 * mem_available() - 1 * GB
+        c.extra["mem_estimate_gb"] = round(est / GB, 2)
+        if est > budget:
+            c.status = "skipped"
+            c.extra["reason"] = f"estimated {est / GB:.1f} GB > budget {budget / GB:.1f} GB"
+            print(f"  {c.label:<9} P={size_name(c.p):<5} k={c.k}: skipped ({c.extra['reason']})", flush=True)
+            return c
+        watch = MemWatch()
+        t0 = time.monotonic()
+        try:
+            fn(c)
+        except BaseException as e:  # noqa: BLE001 - one failed cell does not end the run
+            if isinstance(e, KeyboardInterrupt):
+                raise
+            c.status = "error"
+            c.extra["error"] = str(e)[-3000:]
+            print(f"  {c.label:<9} P={size_name(c.p):<5} k={c.k}: ERROR {str(e)[-1500:]}", flush=True)
+        finally:
+            c.extra["mem_peak_gb"] = round(watch.stop(), 2)
+            c.extra["cell_seconds"] = round(time.monotonic() - t0, 1)
+        if c.status == "ok":
+            print(f"  {c.label:<9} P={size_name(c.p):<5} k={c.k}: median {c.median_ms:9.2f} ms  p90 "
+                  f"{c.p90_ms:9.2f} ms  ({c.rounds} rounds, {c.extra['cell_seconds']:.0f} s, "
+                  f"peak +{c.extra['mem_peak_gb']:.1f} GB)", flush=True)
+        return c
+
+    try:
+        for p in sizes:
+            warm, rounds = default_rounds(p)
+            if a.quick:
+                rounds = min(rounds, 20)
+                warm = min(warm, 3)
+            rounds = a.rounds or rounds
+            warm = a.warmup if a.warmup is not None else warm
+            warm = max(1, warm)
+            cells: dict[tuple[str, int], Cell] = {}
+            tcps: dict[int, Cell] = {}
+            for k in ks:
+                timeout = cell_timeout(p, k, warm + rounds)
+                tcp = None
+                if "tcp" in systems:
+                    def do_tcp(c):
+                        c.extra.update(tcp_bound(p, k))
+                        c.median_ms = c.p90_ms = c.extra["byte_bound_ms"]
+                    tcp = run(Cell("tcp", "one-way", p, k), do_tcp)
+                    tcps[k] = tcp
+                    record(tcp, tcp)
+                for (v, kw), lab in zip(variants, rlps_labels):
+                    c = run(Cell("rlps", v, p, k, rounds=rounds, warmup=warm),
+                            lambda c, kw=kw: run_rlps(c, kw, timeout))
+                    cells[(lab, k)] = c
+                    record(c, tcp)
+                if "ray" in systems:
+                    c = run(Cell("ray", "", p, k, rounds=rounds, warmup=warm), lambda c: run_ray(c, timeout))
+                    cells[("ray", k)] = c
+                    record(c, tcp)
+                if "gloo" in systems:
+                    c = run(Cell("gloo", "", p, k, rounds=rounds, warmup=warm), lambda c: run_gloo(c, timeout))
+                    cells[("gloo", k)] = c
+                    record(c, tcp)
+            print_table(p, ks, cells, labels, rlps_labels, tcps, systems)
+    finally:
+        out_file.close()
+    if SHM_LEFT:
+        print(f"\n# note: {len(SHM_LEFT)} rlps cell(s) left {sum(SHM_LEFT)} shared-memory segment(s) in {SHM_DIR} "
+              "after their processes exited (removed by this benchmark)")
+    print(f"\n# done in {time.monotonic() - started:.0f} s; JSON lines in {os.path.relpath(out_path)}")
+
+
+if __name__ == "__main__":
+    main()

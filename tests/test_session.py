@@ -1,0 +1,279 @@
+"""The fast paths through a real server on loopback: the Session stream, exchange(), inline
+small payloads, same-host shared memory with its fallbacks, and concurrent staging.
+
+Each must give exactly what the plain PushGradient/PullWeights path gives.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import numpy as np
+import pytest
+
+from rlps import ParameterServerClient, shm
+from rlps.client import RlpsClientError, StalePushError
+from rlps.server.app import ParameterServer, ServerConfig
+from rlps.server.core import Settings
+from rlps.server.servicer import ParameterServerServicer, add_to_server, handlers
+from rlps.v1 import parameter_server_pb2 as pb
+from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
+from rlps.wire import specs_of
+from conftest import clients, model, scrape, weights_bytes
+
+PATHS = {
+    "unary": dict(session=False, shm=False),
+    "session": dict(session=True, shm=False),
+    "session+shm": dict(session=True, shm=True),
+}
+
+
+def wait_until(pred, timeout=10.0, what="condition"):
+    """Wait for server state (for arrival order only: the assertions check results)."""
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.002)
+
+
+def arrived(s, wid):
+    return s.call(lambda: wid in s.core.arrivals)
+
+
+def rounds_in_order(s, cs, gs, rounds, order, exchange=True, kind="gradient"):
+    """Every client pushes each round, arriving in `order` (each waits until the previous one
+    is in), and takes the next weights; returns the last Weights of each client."""
+    out = [None] * len(cs)
+
+    def one(i, v):
+        if exchange:
+            out[i] = cs[i].exchange(v, gs[i], reward=float(i) * 3.5 + 1e5, loss=1.0 + i, num_samples=5 + i,
+                                    kind=kind)
+        else:
+            cs[i].push(v, gs[i], reward=float(i) * 3.5 + 1e5, loss=1.0 + i, num_samples=5 + i, kind=kind)
+            out[i] = cs[i].pull(v + 1)
+
+    with ThreadPoolExecutor(len(cs)) as ex:
+        for v in range(rounds):
+            futs = []
+            for i in order:
+                futs.append(ex.submit(one, i, v))
+                wait_until(lambda: arrived(s, cs[i].worker_id) or futs[-1].done(), what=f"w{i} to arrive")
+            for f in futs:
+                f.result()
+    return out
+
+
+@pytest.mark.parametrize("rule", ["r-weighted", "l-weighted-normalized", "fedavg"])
+def test_every_path_gives_bit_identical_weights(make_server, rule):
+    """Unary calls, the Session stream and shared memory fold the same bytes in the same order."""
+    results = {}
+    for name, kw in PATHS.items():
+        for order in ([0, 1, 2], [2, 0, 1]):
+            s = make_server(workers=3, aggregator=rule, optimizer="adam", lr=1e-2)
+            init = model(sizes=((64, 32), (32,), (3000,)))
+            cs = clients(s, 3, init, **kw)
+            assert [c.info.shm for c in cs] == [kw["shm"] and shm.available()] * 3
+            rng = np.random.default_rng(3)
+            gs = [{k: rng.standard_normal(v.shape).astype(np.float32) for k, v in init.items()} for _ in cs]
+            last = rounds_in_order(s, cs, gs, 3, order, exchange=name != "unary",
+                                   kind="parameters" if rule == "fedavg" else "gradient")
+            assert {w.version for w in last} == {3}
+            assert all(w.tensors["t2"].tobytes() == last[0].tensors["t2"].tobytes() for w in last)
+            results[name, tuple(order)] = weights_bytes(s)
+            m = scrape(s)
+            shm_pushed = m.get("rlps_shm_bytes_total{direction=push}", 0)
+            assert (shm_pushed > 0) == (name == "session+shm" and shm.available()), m
+    assert len(set(results.values())) == 1, "paths or arrival orders disagree"
+
+
+def test_push_then_pull_still_works_on_the_session(make_server):
+    s = make_server(workers=2, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    cs = clients(s, 2, init, shm=False)
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    rounds_in_order(s, cs, [g, g], 2, [0, 1], exchange=False)
+    w = cs[1].pull(2)
+    np.testing.assert_array_equal(w.tensors["t0"], init["t0"] - 4.0)
+    assert scrape(s)["rlps_sessions_open"] == 2
+
+
+def test_exchange_of_a_stale_push_raises_with_the_latest_weights(make_server):
+    s = make_server(workers=2, aggregator="sum", barrier_timeout=0.3, min_workers=1)
+    init = model()
+    cs = clients(s, 2, init)
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    assert cs[0].exchange(0, g, loss=1.0).version == 1  # closes at the timeout without w1
+    with pytest.raises(StalePushError) as e:
+        cs[1].exchange(0, g, loss=1.0)
+    assert e.value.reason == "stale_version" and e.value.weights.version == 1
+    assert e.value.weights.tensors["t0"].tobytes() == cs[0].pull(1).tensors["t0"].tobytes()
+
+
+def test_exchange_waits_within_its_deadline_and_the_client_recovers(make_server):
+    s = make_server(workers=2, aggregator="sum")
+    init = model()
+    cs = clients(s, 2, init)
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    t0 = time.monotonic()
+    with pytest.raises(RlpsClientError, match="DEADLINE_EXCEEDED"):
+        cs[0].exchange(0, g, loss=1.0, timeout=0.5)
+    assert time.monotonic() - t0 < 5
+    done = {}
+    t = threading.Thread(target=lambda: done.setdefault("w", cs[0].exchange(0, g, loss=1.0)))
+    t.start()
+    w1 = cs[1].exchange(0, g, loss=1.0)
+    t.join(10)
+    assert w1.version == done["w"].version == 1
+    assert done["w"].pushed.duplicate  # the push of the timed-out exchange had been counted
+    assert s.call(lambda: s.core.status().rounds_completed) == 1
+
+
+def session_call(stub, msgs):
+    return list(stub.Session(iter(msgs), timeout=10))
+
+
+def test_refusal_inside_a_session_keeps_the_session_and_the_model(make_server):
+    s = make_server(workers=2, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    cs = clients(s, 2, init, session=False)
+    before = weights_bytes(s)
+    specs = [sp.to_proto() for sp in specs_of(init)]
+    good = b"".join(np.ones_like(v).tobytes() for v in init.values())
+    bad_specs = [pb.TensorSpec(name=p.name, dtype=p.dtype, shape=list(p.shape)[::-1] + [1], role=p.role)
+                 for p in specs]
+
+    def hdr(**kw):
+        return pb.PushHeader(worker_id="w0", version=0, loss=1.0, kind=pb.GRADIENT, tensors=specs,
+                             total_bytes=len(good), **kw)
+
+    with grpc.insecure_channel(s.address) as ch:
+        stub = pb_grpc.ParameterServerStub(ch)
+        out = session_call(stub, [
+            pb.SessionRequest(push=pb.PushHeader(worker_id="w0", version=0, loss=1.0, kind=pb.GRADIENT,
+                                                 tensors=bad_specs, total_bytes=len(good))),
+            pb.SessionRequest(data=good),                                      # skipped with its push
+            pb.SessionRequest(push=hdr(reward=float("nan"))),                  # refused before any data
+            pb.SessionRequest(data=good),
+            pb.SessionRequest(push=hdr()), pb.SessionRequest(data=good),        # accepted
+            pb.SessionRequest(pull=pb.PullRequest(worker_id="w0", min_version=0)),
+        ])
+    kinds = [m.WhichOneof("payload") for m in out]
+    assert kinds[:4] == ["error", "error", "ack", "weights"], kinds
+    assert out[0].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0] and out[0].error.reason == "wrong_shape"
+    assert out[1].error.reason == "non_finite"
+    assert b"".join(m.data for m in out[4:]) == before  # the round is still open: the model is unchanged
+    assert s.call(lambda: s.core.status().pushes_in_round) == 1
+    cs[1].push(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
+    np.testing.assert_array_equal(cs[1].pull(1).tensors["t0"], init["t0"] - 2.0)
+
+
+def test_client_falls_back_to_plain_calls_on_a_server_without_session():
+    """A server that predates Session: the client notices UNIMPLEMENTED and carries on."""
+    import asyncio
+
+    cfg = ServerConfig(Settings(barrier_size=1, aggregator="sum", optimizer="sgd", lr=1.0), host="127.0.0.1", port=0)
+    loop = asyncio.new_event_loop()
+    ps = ParameterServer(cfg)
+
+    async def start():
+        server = grpc.aio.server()
+        methods = handlers(ParameterServerServicer(ps.core))
+        del methods["Session"]
+        add_to_server(None, server, methods)
+        port = server.add_insecure_port("127.0.0.1:0")
+        await server.start()
+        return server, port
+
+    th = threading.Thread(target=loop.run_forever, daemon=True)
+    th.start()
+    server, port = asyncio.run_coroutine_threadsafe(start(), loop).result(30)
+    try:
+        init = model()
+        c = ParameterServerClient(f"127.0.0.1:{port}", name="old", timeout=10)
+        c.join(init)
+        c.propose_initial(init)
+        w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
+        assert w.version == 1 and not c.use_session
+        np.testing.assert_array_equal(w.tensors["t0"], init["t0"] - 1.0)
+        c.close()
+    finally:
+        asyncio.run_coroutine_threadsafe(server.stop(0), loop).result(30)
+        loop.call_soon_threadsafe(loop.stop)
+        th.join(10)
+
+
+@pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+def test_shared_memory_is_not_used_across_ipc_namespaces(tmp_path):
+    """A server that sees another shared-memory folder (another host or IPC namespace): the probe
+    fails and tensors stream."""
+    env = dict(os.environ, RLPS_SHM_DIR=str(tmp_path))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rlps.cli", "server", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
+         "--workers", "1", "--aggregator", "sum", "--optimizer", "sgd", "--lr", "1"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        port = re.search(r":(\d+)", proc.stdout.readline()).group(1)
+        init = model()
+        c = ParameterServerClient(f"127.0.0.1:{port}", name="far", timeout=10)
+        assert not c.join(init).shm
+        c.propose_initial(init)
+        w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
+        np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 1.0)
+        assert not os.listdir(tmp_path) or all(n.startswith("rlps-srv-") for n in os.listdir(tmp_path))
+        c.close()
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def test_server_with_shm_off_streams(make_server):
+    s = make_server(workers=1, aggregator="sum", shm=False)
+    init = model()
+    (c,) = clients(s, 1, init)
+    assert not c.info.shm
+    c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
+    assert scrape(s).get("rlps_shm_bytes_total{direction=push}", 0) == 0
+
+
+@pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+def test_a_reader_notices_a_slot_overwritten_while_it_read(make_server):
+    """The seqlock: weights announced for a slot that a newer version has since reused are not
+    returned; the client pulls the latest by stream instead."""
+    s = make_server(workers=1, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    (c,) = clients(s, 1, init, recycle=True)
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    stale = s.call(lambda: s.core.model.released)  # version 0, in slot A
+    header = pb.PullHeader(version=0, tensors=stale.tensor_protos(), total_bytes=len(stale.view))
+    header.shm.CopyFrom(stale.shm_ref())
+    assert c._read_shm(header).version == 0
+    for v in range(2):  # version 1 goes to slot B, version 2 reuses slot A
+        c.exchange(v, g, loss=1.0)
+    assert c._read_shm(header) is None
+    assert c.pull(0).version == 2
+
+
+def test_many_concurrent_pushes_share_a_few_staging_buffers(make_server):
+    """12 pushes stream at once through 2 staging buffers, in any arrival order; the sums are
+    folded in worker-index order all the same."""
+    results = []
+    init = model(sizes=((100, 50),))  # 20 kB; staging_bytes below allows two buffers
+    rng = np.random.default_rng(1)
+    gs = [{"t0": rng.standard_normal((100, 50)).astype(np.float32)} for _ in range(12)]
+    for order in (list(range(12)), list(rng.permutation(12))):
+        s = make_server(workers=12, aggregator="l-weighted", optimizer="adam", staging_bytes=1)
+        assert s.call(lambda: s.core._staging_limit) == 2
+        cs = clients(s, 12, init, shm=False)
+        with ThreadPoolExecutor(12) as ex:
+            futs = [ex.submit(cs[i].exchange, 0, gs[i], loss=1.0 + i) for i in order]
+            assert {f.result(30).version for f in futs} == {1}
+        results.append(weights_bytes(s))
+    assert results[0] == results[1]
