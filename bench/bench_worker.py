@@ -121,6 +121,11 @@ def learn_local(seed: int, lr: float, budget: float) -> dict:
 
 
 def learn_distributed(workers: int, seed: int, lr: float, budget: float) -> dict:
+    """Time to the thresholds of the distributed loop, counted like the local one: from the
+    moment training starts (the run's initial weights are on the server, every worker process
+    has imported its stack and joined) to the round whose window reaches the threshold,
+    using the round log's wall clock. Process start-up (about 2 s of imports) is reported
+    apart, as it is a cost of the worker processes, not of a round."""
     from rlps.server.app import ServerConfig, ServerHandle
     from rlps.server.core import Settings
 
@@ -130,28 +135,35 @@ def learn_distributed(workers: int, seed: int, lr: float, budget: float) -> dict
                            host="127.0.0.1", port=0, metrics_port=0, round_log=str(log))
         with ServerHandle(cfg) as server:
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
-            t0 = time.perf_counter()
+            spawned = time.time()
             procs = [subprocess.Popen([sys.executable, "-m", "rlps.worker", "--server", server.address,
                                        "--name", f"w{i}", "--quiet"], env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                      for i in range(workers)]
             hits: dict = {t: None for t in THRESHOLDS}
+            start = None
             try:
-                while time.perf_counter() - t0 < budget and hits[THRESHOLDS[-1]] is None:
+                while time.time() - spawned < budget and hits[THRESHOLDS[-1]] is None:
+                    if start is None:
+                        # harness: note when training starts (all joined, weights initialised)
+                        st = server.call(server.core.status)
+                        if st.initialized and sum(w.active for w in st.workers) >= workers:
+                            start = time.time()
+                        time.sleep(0.005)
+                        continue
                     time.sleep(0.25)
                     if not log.exists():
                         continue
-                    now = time.perf_counter() - t0
                     recs = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
-                    rows = [(0.0, r["env_steps"], r["reward_mean"]) for r in recs if r["round_env_steps"] > 0]
-                    for t, h in _first_hits(rows).items():
-                        if hits[t] is None and h is not None:
-                            hits[t] = (now, h[1])  # polled every 0.25 s
+                    rows = [(r["wall"] - start, r["env_steps"], r["reward_mean"]) for r in recs
+                            if r["round_env_steps"] > 0]
+                    hits = _first_hits(rows)
             finally:
                 for p in procs:
                     p.terminate()
                 for p in procs:
                     p.wait(30)
+    hits["startup"] = (start - spawned) if start else None
     return hits
 
 
@@ -166,9 +178,13 @@ def learn(args: argparse.Namespace) -> None:
         rows = [("local (1 process)", learn_local(seed, args.lr, args.budget))]
         for n in args.workers:
             rows.append((f"rlps, {n} workers", learn_distributed(n, seed, args.lr, args.budget)))
+        base = rows[0][1][THRESHOLDS[-1]]
         for name, hits in rows:
-            print(f"seed {seed}  {name:<18} " + "   ".join(f">= {t:.0f}: {_fmt(hits[t])}" for t in THRESHOLDS),
-                  flush=True)
+            h = hits[THRESHOLDS[-1]]
+            ratio = f"   {h[0] / base[0]:.2f}x local" if h and base else ""
+            up = f"   (+{hits['startup']:.1f} s process start-up)" if hits.get("startup") else ""
+            print(f"seed {seed}  {name:<18} " + "   ".join(f">= {t:.0f}: {_fmt(hits[t])}" for t in THRESHOLDS)
+                  + ratio + up, flush=True)
 
 
 def main() -> None:
