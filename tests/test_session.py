@@ -277,3 +277,20 @@ def test_many_concurrent_pushes_share_a_few_staging_buffers(make_server):
             assert {f.result(30).version for f in futs} == {1}
         results.append(weights_bytes(s))
     assert results[0] == results[1]
+
+
+@pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+def test_a_segment_the_server_cannot_open_falls_back_to_the_stream(make_server):
+    s = make_server(workers=1, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    (c,) = clients(s, 1, init)
+    assert c.info.shm
+    before = scrape(s)["rlps_shm_bytes_total{direction=push}"]  # the initial weights came this way
+    gone = shm.Segment.create("cli", sum(v.nbytes for v in init.values()))
+    os.unlink(os.path.join(shm.SHM_DIR, gone.name))  # mapped here, no longer openable by name
+    c._push_segment = gone
+    w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
+    np.testing.assert_array_equal(w.tensors["t0"], init["t0"] - 1.0)
+    m = scrape(s)
+    assert m["rlps_rejected_requests_total{reason=shm_unavailable}"] == 1
+    assert m["rlps_shm_bytes_total{direction=push}"] == before and not c._shm_ok

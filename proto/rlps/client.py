@@ -99,6 +99,14 @@ class PushResult:
     duplicate: bool
 
 
+def _reason(e: grpc.RpcError) -> str:
+    """The server's machine-readable reason of a refusal (trailing metadata rlps-reason)."""
+    try:
+        return dict(e.trailing_metadata() or ()).get("rlps-reason", "")
+    except Exception:  # an error raised before the call had metadata
+        return ""
+
+
 class ParameterServerClient:
     """A worker's connection to an rlps server.
 
@@ -267,6 +275,10 @@ class ParameterServerClient:
                 if code == grpc.StatusCode.UNIMPLEMENTED and self._fell_back:
                     self._fell_back = False  # the same call again, on the plain RPCs
                     continue
+                if _reason(e) == "shm_unavailable" and self._shm_ok:
+                    log.info("server cannot map this worker's segment (%s): streaming from now on", e.details())
+                    self._shm_ok = False  # the same call again, with the bytes in the stream
+                    continue
                 retryable = code == grpc.StatusCode.UNAVAILABLE or (
                     retry_deadline and code == grpc.StatusCode.DEADLINE_EXCEEDED)
                 if retryable and attempt < self.retries:
@@ -285,8 +297,7 @@ class ParameterServerClient:
                     if self.on_rejoin is not None:
                         self.on_rejoin(info)
                     continue
-                reason = dict(e.trailing_metadata() or ()).get("rlps-reason", "")
-                raise RlpsClientError(code, e.details(), reason) from None
+                raise RlpsClientError(code, e.details(), _reason(e)) from None
         raise AssertionError("unreachable")
 
     # ----------------------------------------------------------- membership
@@ -546,7 +557,7 @@ class ParameterServerClient:
             try:
                 pushed = self._push_result(self._answer(sess, "ack"))
             except SessionRefused as e:
-                if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                if e.code() != grpc.StatusCode.FAILED_PRECONDITION or _reason(e) == "shm_unavailable":
                     self._read_weights_or_error(sess)
                     raise
                 refusal.append(e)
@@ -562,7 +573,7 @@ class ParameterServerClient:
             try:
                 pushed = self._unary_push(self._header(version, specs, views, **meta), views)
             except grpc.RpcError as e:
-                if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                if e.code() != grpc.StatusCode.FAILED_PRECONDITION or _reason(e) == "shm_unavailable":
                     raise
                 refusal.append(e)
                 return self._unary_pull(0, self.pull_timeout)
@@ -574,8 +585,7 @@ class ParameterServerClient:
         w = self._call(once)
         if refusal:
             e = refusal[-1]
-            reason = dict(e.trailing_metadata() or ()).get("rlps-reason", "")
-            err = StalePushError(e.code(), e.details(), reason)
+            err = StalePushError(e.code(), e.details(), _reason(e))
             err.weights = w
             raise err
         return w
