@@ -198,16 +198,20 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 except StopAsyncIteration:
                     return
                 kind = msg.WhichOneof("payload") if chunk_data(msg) is None else "data"
-                if kind in ("push", "exchange"):
-                    header = getattr(msg, kind)
-                    ack = await self._session_push(header, stream)
-                    yield ack
-                    if kind == "exchange":
-                        after = (ack.ack.next_version if ack.WhichOneof("payload") == "ack" else 0)
-                        # The weights come in shared memory when this worker negotiated it.
-                        pull = pb.PullRequest(worker_id=header.worker_id, min_version=after, shm=True, inline=True)
-                        async for item in self._session_pull(pull):
-                            yield item
+                if kind == "push":
+                    yield await self._session_push(msg.push, stream)
+                elif kind == "exchange":
+                    header = msg.exchange
+                    answer = await self._session_push(header, stream)
+                    accepted = answer.WhichOneof("payload") == "ack"
+                    if not accepted:
+                        yield answer
+                    # The weights come in shared memory when this worker negotiated it.
+                    pull = pb.PullRequest(worker_id=header.worker_id, shm=True, inline=True,
+                                          min_version=answer.ack.next_version if accepted else 0)
+                    wrap = functools.partial(_exchanged, answer.ack) if accepted else _weights_message
+                    async for item in self._session_pull(pull, wrap):
+                        yield item
                 elif kind == "pull":
                     async for item in self._session_pull(msg.pull):
                         yield item
@@ -258,7 +262,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             pass
         return answer
 
-    async def _session_pull(self, request: pb.PullRequest) -> AsyncIterator:
+    async def _session_pull(self, request: pb.PullRequest, wrap=None) -> AsyncIterator:
         t0, code = time.monotonic(), grpc.StatusCode.OK
         try:
             try:
@@ -268,7 +272,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 self._reject(e)
                 yield _session_error(e)
                 return
-            for item in self._weights(released, request, _weights_message):
+            for item in self._weights(released, request, wrap or _weights_message):
                 yield item
         finally:
             self._count("PullWeights", code, t0)
@@ -276,6 +280,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
 
 def _weights_message(header: pb.PullHeader) -> pb.SessionResponse:
     return pb.SessionResponse(weights=header)
+
+
+def _exchanged(ack: pb.PushResponse, header: pb.PullHeader) -> pb.SessionResponse:
+    return pb.SessionResponse(exchanged=pb.Exchanged(ack=ack, weights=header))
 
 
 def _session_error(e: errors.Refused) -> pb.SessionResponse:

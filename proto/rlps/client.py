@@ -131,6 +131,7 @@ class ParameterServerClient:
         self.recycle = recycle
         self._session: Session | None = None
         self._fell_back = False
+        self._layout: tuple | None = None
         self._watchdog: Watchdog | None = None
         self._shm_ok = False
         self._push_segment: "shm.Segment | None" = None
@@ -454,15 +455,23 @@ class ParameterServerClient:
                 num_samples: int, kind: str, env_steps: int, session: bool = False) -> pb.PushHeader:
         """The push's header; on the same host the bytes go to shared memory, and small
         pushes on a session travel inside it (servers with Session accept both)."""
-        header = pb.PushHeader(worker_id=self.worker_id, version=version, reward=float(reward),
-                               loss=float(loss), num_samples=int(num_samples), kind=_KINDS[kind],
-                               tensors=[s.to_proto() for s in specs], env_steps=int(env_steps),
-                               total_bytes=sum(len(v) for v in views))
+        header = pb.PushHeader()
+        header.CopyFrom(self._layout_header(specs))  # the specs, built once per layout
+        header.worker_id, header.version = self.worker_id, int(version)
+        header.reward, header.loss = float(reward), float(loss)
+        header.num_samples, header.kind, header.env_steps = int(num_samples), _KINDS[kind], int(env_steps)
+        header.total_bytes = sum(len(v) for v in views)
         if self._shm_ok and self._stage_in_shm(views):
             header.shm.name, header.shm.offset, header.shm.length = self._push_segment.name, 0, header.total_bytes
         elif session and header.total_bytes <= INLINE_LIMIT:
             header.data = b"".join(views)
         return header
+
+    def _layout_header(self, specs: list[Spec]) -> pb.PushHeader:
+        key = tuple(specs)
+        if self._layout is None or self._layout[0] != key:
+            self._layout = (key, pb.PushHeader(tensors=[s.to_proto() for s in specs]))
+        return self._layout[1]
 
     def _stage_in_shm(self, views: list[memoryview]) -> bool:
         """Copy a push into this client's segment (created or grown as needed)."""
@@ -555,15 +564,15 @@ class ParameterServerClient:
         def in_session(sess: Session) -> Weights:
             self._send_push(sess, "exchange", self._header(version, specs, views, **meta, session=True), views)
             try:
-                pushed = self._push_result(self._answer(sess, "ack"))
+                done = self._answer(sess, "exchanged")
             except SessionRefused as e:
                 if e.code() != grpc.StatusCode.FAILED_PRECONDITION or _reason(e) == "shm_unavailable":
                     self._read_weights_or_error(sess)
                     raise
                 refusal.append(e)
-                pushed = None
-            w = self._read_weights(sess, self._answer(sess, "weights"))
-            w.pushed = pushed
+                return self._read_weights(sess, self._answer(sess, "weights"))
+            w = self._read_weights(sess, done.weights)
+            w.pushed = self._push_result(done.ack)
             return w
 
         def once() -> Weights:

@@ -234,16 +234,26 @@ class SessionError(_message.Message):
     def __init__(self, code: _Optional[int] = ..., message: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class SessionResponse(_message.Message):
-    __slots__ = ("weights", "data", "ack", "error")
+    __slots__ = ("weights", "data", "ack", "error", "exchanged")
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
     ACK_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    EXCHANGED_FIELD_NUMBER: _ClassVar[int]
     weights: PullHeader
     data: bytes
     ack: PushResponse
     error: SessionError
-    def __init__(self, weights: _Optional[_Union[PullHeader, _Mapping]] = ..., data: _Optional[bytes] = ..., ack: _Optional[_Union[PushResponse, _Mapping]] = ..., error: _Optional[_Union[SessionError, _Mapping]] = ...) -> None: ...
+    exchanged: Exchanged
+    def __init__(self, weights: _Optional[_Union[PullHeader, _Mapping]] = ..., data: _Optional[bytes] = ..., ack: _Optional[_Union[PushResponse, _Mapping]] = ..., error: _Optional[_Union[SessionError, _Mapping]] = ..., exchanged: _Optional[_Union[Exchanged, _Mapping]] = ...) -> None: ...
+
+class Exchanged(_message.Message):
+    __slots__ = ("ack", "weights")
+    ACK_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    ack: PushResponse
+    weights: PullHeader
+    def __init__(self, ack: _Optional[_Union[PushResponse, _Mapping]] = ..., weights: _Optional[_Union[PullHeader, _Mapping]] = ...) -> None: ...
 
 class StatusRequest(_message.Message):
     __slots__ = ()

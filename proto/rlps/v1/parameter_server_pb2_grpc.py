@@ -125,11 +125,12 @@ class ParameterServerServicer:
         pull      a PullRequest. Answered by `weights` (a PullHeader, then its
         data messages unless the header names a shared-memory
         segment) or one `error`, with PullWeights' semantics.
-        exchange  a push immediately followed by a pull: after the push's `ack`
-        (or `error`) the server sends the weights of the ack's
-        next_version or, when the push was refused, the latest
-        released weights (or an `error` for the pull). Always two
-        answers, so the worker never waits on a version that will not
+        exchange  a push immediately followed by a pull. Accepted: one
+        `exchanged` answer (the ack and the header of the weights of
+        its next_version, then their data messages unless in shared
+        memory or inline). Refused: an `error` for the push, then the
+        latest released weights (`weights`, or an `error` for the
+        pull), so the worker never waits on a version that will not
         come.
         Requests are served one at a time, in order; a refusal is an `error`
         message and the session goes on. Authentication is the call's metadata.
