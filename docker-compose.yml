@@ -58,10 +58,16 @@ services:
       retries: 5
       start_period: 60s
     restart: unless-stopped
+    # Same-host fast path: the workers join this container's IPC namespace, so they share
+    # its /dev/shm and tensors skip the byte stream (negotiated at Join; after a server
+    # restart the workers' probe fails and they stream until they are recreated).
+    ipc: shareable
+    shm_size: ${RLPS_SHM_SIZE:-1g}        # room for 2 released versions + 1 push per worker
 
   worker:
     <<: *rlps-image
     command: ["worker"]
+    ipc: "service:parameter-server"   # shares the server's /dev/shm (see above)
     environment:
       RLPS_SERVER: ${RLPS_SERVER:-parameter-server:50051}   # another machine: RLPS_SERVER=host:50051
       RLPS_NAME: "{hostname}"   # the container's hostname survives restarts: a restarted worker rejoins as itself

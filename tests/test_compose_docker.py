@@ -118,7 +118,8 @@ class Stack:
         from prometheus_client.parser import text_string_to_metric_families
 
         text = urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/metrics", timeout=5).read().decode()
-        return {s.name: s.value for f in text_string_to_metric_families(text) for s in f.samples if not s.labels}
+        return {s.name + "".join(f"{{{k}={v}}}" for k, v in sorted(s.labels.items())): s.value
+                for f in text_string_to_metric_families(text) for s in f.samples}
 
     def wait(self, what: str, pred, timeout: float, every: float = 0.5):
         deadline = time.monotonic() + timeout
@@ -227,6 +228,8 @@ def test_02_up_and_rounds_advance_with_three_workers(stack):
     stack.wait("rounds_total to advance", lambda: stack.metrics()["rlps_rounds_total"] > m1["rlps_rounds_total"],
                timeout=60)
     assert m1["rlps_push_bytes_total"] > 0 and m1["rlps_pull_bytes_total"] > 0
+    # the workers share the server's IPC namespace (compose `ipc:`): tensors go through /dev/shm
+    assert m1["rlps_shm_bytes_total{direction=push}"] > 0 and m1["rlps_shm_bytes_total{direction=pull}"] > 0
     stack.round0 = st
 
 

@@ -66,7 +66,9 @@ class Segment:
         except OSError as e:
             raise ShmError(f"cannot create {name}: {e}") from None
         try:
-            os.ftruncate(fd, max(size, 1))
+            # Reserve the pages now: a tmpfs that is too small (Docker's default /dev/shm is
+            # 64 MB) then fails here, and the caller streams, instead of SIGBUS on a write.
+            os.posix_fallocate(fd, 0, max(size, 1))
             mm = mmap.mmap(fd, max(size, 1))
         except OSError as e:
             os.unlink(_path(name))
