@@ -25,6 +25,7 @@ from rlps.channel import SERVER_OPTIONS
 from rlps.server import checkpoint
 from rlps.server.core import ParameterServerCore, RoundRecord, Settings
 from rlps.server.metrics import ServerMetrics
+from rlps.server.model import warm_up
 from rlps.server.servicer import ParameterServerServicer, add_to_server
 from rlps.v1 import parameter_server_pb2 as pb
 
@@ -96,6 +97,9 @@ class ParameterServer:
         self._metrics_http = None
 
     async def start(self) -> None:
+        # torch imports its compiler stack when the first optimizer is built (seconds): do it
+        # now, not inside the first INITIAL push on the event loop with workers waiting.
+        await asyncio.to_thread(warm_up, self.cfg.settings.optimizer)
         server = grpc.aio.server(options=SERVER_OPTIONS)
         add_to_server(ParameterServerServicer(self.core, token=self.cfg.token), server)
         self.health = health.aio.HealthServicer()

@@ -138,6 +138,17 @@ class Model:
         return self.store.write(self.version, self.specs, [wire_bytes(self.tensors[s.name]) for s in self.specs])
 
 
+def warm_up(optimizer: str) -> None:
+    """Build and step a throwaway optimizer once, so that torch's lazy imports happen now."""
+    m = Model(optimizer)
+    spec = Spec("warm_up", pb.FLOAT32, (1,))
+    m.set_layout([spec])
+    m.initialize({"warm_up": np.zeros(1, np.float32)})
+    m.update_buffers["warm_up"][:] = 0.0
+    m.step({}, "gradient")
+    m.store.close()
+
+
 def _finite(t: torch.Tensor) -> bool:
     if t.dtype == torch.bfloat16:
         return bool(torch.isfinite(t.sum(dtype=torch.float32)) or torch.isfinite(t).all())

@@ -11,7 +11,7 @@ shared-memory readers hold nothing and are protected by the slot's seqlock.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 from rlps import shm
@@ -61,6 +61,8 @@ class Released:
     sequence: int = 0
     _protos: list | None = None
     _inline: bytes | None = None
+    #: Serialized answers for this version, by (mode, wrapping): the same for every worker.
+    encoded: dict = field(default_factory=dict)
 
     def tensor_protos(self) -> list[pb.TensorSpec]:
         """The specs as messages, built once per version."""

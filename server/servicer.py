@@ -20,7 +20,7 @@ from rlps.server.core import ParameterServerCore
 from rlps.server.released import Released
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, chunk_data, chunk_decoder, encode_chunk
+from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, Encoded, chunk_data, chunk_decoder, encode_chunk
 
 
 def _handled(method: str, streaming_response: bool = False):
@@ -151,25 +151,33 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
     @_handled("PullWeights", streaming_response=True)
     async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
         released = await self.core.released_version(request.min_version, request.worker_id)
-        for item in self._weights(released, request, pb.PullChunk):
+        for item in self._weights(released, request, _pull_chunk, b"pull"):
             yield item
 
-    def _weights(self, released: Released, request: pb.PullRequest, message_cls) -> Iterator:
-        """A released version as a header plus data chunks, or a header naming its
-        shared-memory slot when the worker negotiated shared memory."""
-        header = pb.PullHeader(version=released.version, tensors=released.tensor_protos(),
-                               total_bytes=len(released.view))
+    def _weights(self, released: Released, request: pb.PullRequest, wrap, key: bytes) -> Iterator:
+        """A released version as a header plus data chunks, or one message naming its
+        shared-memory slot (worker negotiated shared memory) or carrying it inline.
+
+        `wrap(header)` is the message around the header; `key` names that wrapping.
+        Every worker of a version gets the same header, so it is serialized once."""
         ref = released.shm_ref() if request.shm and self.core.uses_shm(request.worker_id) else None
+        mode = "shm" if ref else "inline" if request.inline and len(released.view) <= INLINE_LIMIT else "stream"
         if ref is not None:
-            header.shm.CopyFrom(ref)
             self.metrics.shm_bytes.labels("pull").inc(ref.length)
-            yield message_cls(header=header)
+        encoded = released.encoded.get((mode, key))
+        if encoded is None:
+            header = pb.PullHeader(version=released.version, tensors=released.tensor_protos(),
+                                   total_bytes=len(released.view))
+            if ref is not None:
+                header.shm.CopyFrom(ref)
+            elif mode == "inline":
+                header.data = released.inline()
+            encoded = Encoded(wrap(header).SerializeToString())
+            if len(released.encoded) < 8:
+                released.encoded[mode, key] = encoded
+        yield encoded
+        if mode != "stream":
             return
-        if request.inline and len(released.view) <= INLINE_LIMIT:
-            header.data = released.inline()
-            yield message_cls(header=header)
-            return
-        yield message_cls(header=header)
         released.hold()  # the slot is not reused while this pull streams from it
         try:
             view, step = released.view, self.chunk_bytes
@@ -209,8 +217,12 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                     # The weights come in shared memory when this worker negotiated it.
                     pull = pb.PullRequest(worker_id=header.worker_id, shm=True, inline=True,
                                           min_version=answer.ack.next_version if accepted else 0)
-                    wrap = functools.partial(_exchanged, answer.ack) if accepted else _weights_message
-                    async for item in self._session_pull(pull, wrap):
+                    if accepted:
+                        wrap = functools.partial(_exchanged, answer.ack)
+                        key = b"exchanged" + answer.ack.SerializeToString()
+                    else:
+                        wrap, key = _weights_message, b"weights"
+                    async for item in self._session_pull(pull, wrap, key):
                         yield item
                 elif kind == "pull":
                     async for item in self._session_pull(msg.pull):
@@ -262,7 +274,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             pass
         return answer
 
-    async def _session_pull(self, request: pb.PullRequest, wrap=None) -> AsyncIterator:
+    async def _session_pull(self, request: pb.PullRequest, wrap=None, key: bytes = b"weights") -> AsyncIterator:
         t0, code = time.monotonic(), grpc.StatusCode.OK
         try:
             try:
@@ -272,10 +284,14 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 self._reject(e)
                 yield _session_error(e)
                 return
-            for item in self._weights(released, request, wrap or _weights_message):
+            for item in self._weights(released, request, wrap or _weights_message, key):
                 yield item
         finally:
             self._count("PullWeights", code, t0)
+
+
+def _pull_chunk(header: pb.PullHeader) -> pb.PullChunk:
+    return pb.PullChunk(header=header)
 
 
 def _weights_message(header: pb.PullHeader) -> pb.SessionResponse:

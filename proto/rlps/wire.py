@@ -200,8 +200,20 @@ def _varint(n: int) -> bytes:
             return bytes(out)
 
 
+class Encoded:
+    """A message already serialized (e.g. once per released version for every puller):
+    encode_chunk sends its bytes as they are."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+
 def encode_chunk(item) -> bytes:
     """Serializer for a stream of chunk messages: raw bytes/memoryview -> a data chunk."""
+    if isinstance(item, Encoded):
+        return item.data
     if isinstance(item, (bytes, bytearray, memoryview)):
         return b"".join((b"\x12", _varint(len(item)), item))
     return item.SerializeToString()
