@@ -42,7 +42,7 @@ from rlps.server.metrics import ServerMetrics
 from rlps.server.model import Model, as_numeric as _numeric
 from rlps.server.released import Released
 from rlps.server.rules import Update, make_rule
-from rlps.server.sums import RoundSums, all_finite
+from rlps.server.sums import RoundSums, all_finite, plan
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
 
@@ -164,6 +164,7 @@ class ParameterServerCore:
         self._staging_waiters: dict[str, Arrival] = {}
         self._initial_lock = asyncio.Lock()
         self._accepted_layouts: dict[tuple, list[Spec]] = {}
+        self._plans: dict[tuple, list] = {}
         self._release_event = asyncio.Event()
         self._timer: asyncio.TimerHandle | None = None
         self._timed_out = False
@@ -312,15 +313,14 @@ class ParameterServerCore:
         buffer = None
         try:
             if segment is not None:
-                values = split(specs, segment)
                 await self._expect_no_data(data)
                 await self._wait(arrival.turn)
-                await self._offload(self._validate_and_fold, specs, values, arrival.score)
+                await self._offload(self._validate_and_fold, specs, segment, arrival.score)
             else:
                 buffer = await self._stage(arrival)
-                values = await self._receive(specs, data, header.total_bytes, buffer)
+                payload = await self._receive(specs, data, header.total_bytes, buffer)
                 await self._wait(arrival.turn)
-                await self._offload(self._fold, specs, values, arrival.score)
+                await self._offload(self._fold, specs, payload, arrival.score)
         except BaseException:
             if self.arrivals.get(member.worker_id) is arrival:
                 del self.arrivals[member.worker_id]
@@ -353,16 +353,16 @@ class ParameterServerCore:
             if self.model.initialized:  # another proposal won while we waited
                 return self._ack(self.model.version, duplicate=True)
             if header.HasField("shm"):
-                values = split(specs, self._push_segment(self._member(header.worker_id), header, specs))
+                payload = self._push_segment(self._member(header.worker_id), header, specs)
                 await self._expect_no_data(data)
-                self._validate(specs, values)
+                self._validate(specs, payload)
                 self._count_shm_push(specs)
             else:
                 buffer = bytearray(sum(s.nbytes for s in specs))
-                values = await self._receive(specs, data, header.total_bytes, buffer)
+                payload = await self._receive(specs, data, header.total_bytes, buffer)
             if self.model.specs is None:
                 self._set_layout(specs)
-            self.model.initialize(values)
+            self.model.initialize(split(specs, payload))
         self._opened = time.monotonic()
         self.metrics.model_version.set(self.model.version)
         self._announce_release()
@@ -374,7 +374,7 @@ class ParameterServerCore:
 
     # ------------------------------------------------------------- data path
     async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes], declared: int,
-                       buffer: bytearray) -> dict[str, np.ndarray]:
+                       buffer: bytearray) -> memoryview:
         """Stream a payload into a staging buffer and validate it; nothing is folded yet."""
         total = sum(s.nbytes for s in specs)
         if declared and declared != total:
@@ -397,23 +397,30 @@ class ParameterServerCore:
             if declared:
                 raise errors.StreamCut(f"stream cut off mid-push after {pos} of {total} bytes; nothing was counted")
             raise errors.InvalidUpdate(f"stream ended after {pos} of {total} bytes", "wrong_length")
-        values = split(specs, view[:total])
-        await self._offload(self._validate, specs, values)
+        payload = view[:total]
+        await self._offload(self._validate, specs, payload)
         self.metrics.push_bytes.inc(total)
-        return values
+        return payload
 
     @staticmethod
-    def _validate(specs: list[Spec], values: dict[str, np.ndarray]) -> None:
-        for s in specs:
-            if not all_finite(_numeric(values[s.name], s)):
-                raise errors.InvalidUpdate(f"tensor {s.name!r} has non-finite values", "non_finite")
+    def _validate(specs: list[Spec], payload: memoryview) -> None:
+        """Every value finite, checked run by run on the native dtype (tensor by tensor
+        only to name the culprit)."""
+        if all(all_finite(r.values(payload)) for r in plan(specs)):
+            return
+        values = split(specs, payload)
+        bad = next(s for s in specs if not all_finite(_numeric(values[s.name], s)))
+        raise errors.InvalidUpdate(f"tensor {bad.name!r} has non-finite values", "non_finite")
 
-    def _fold(self, specs: list[Spec], values: dict[str, np.ndarray], score: float) -> None:
-        self.sums.fold({s.name: _numeric(values[s.name], s) for s in specs}, score)
+    def _fold(self, specs: list[Spec], payload: memoryview, score: float) -> None:
+        runs = self._plans.get(tuple(specs))
+        if runs is None:
+            runs = self._plans[tuple(specs)] = self.sums.plan(specs)
+        self.sums.fold_payload(payload, runs, score)
 
-    def _validate_and_fold(self, specs: list[Spec], values: dict[str, np.ndarray], score: float) -> None:
-        self._validate(specs, values)
-        self._fold(specs, values, score)
+    def _validate_and_fold(self, specs: list[Spec], payload: memoryview, score: float) -> None:
+        self._validate(specs, payload)
+        self._fold(specs, payload, score)
         self._count_shm_push(specs)
 
     def _count_shm_push(self, specs: list[Spec]) -> None:
@@ -653,6 +660,7 @@ class ParameterServerCore:
     def _set_layout(self, specs: list[Spec]) -> None:
         self.model.set_layout(specs)
         self._accepted_layouts = {}
+        self._plans: dict[tuple, list] = {}
         self.sums = RoundSums(specs, weighted=self.rule.scored)
         nbytes = sum(s.nbytes for s in specs)
         self._staging_free = []

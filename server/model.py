@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from rlps.server.released import Released, ReleasedStore
-from rlps.server.sums import all_finite
+from rlps.server.sums import all_finite, as_numeric  # noqa: F401 (as_numeric re-exported)
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
@@ -29,14 +29,6 @@ def to_torch(array: np.ndarray, spec: Spec) -> torch.Tensor:
     if spec.dtype == pb.BFLOAT16:
         return torch.from_numpy(array.view(np.int16).copy()).view(torch.bfloat16).reshape(spec.shape)
     return torch.from_numpy(np.array(array, copy=True)).reshape(spec.shape)
-
-
-def as_numeric(array: np.ndarray, spec: Spec) -> np.ndarray:
-    """A wire array as NumPy can compute with it: itself, or float32 values for bfloat16
-    (stored as uint16 words; NumPy has no bfloat16)."""
-    if spec.dtype == pb.BFLOAT16:
-        return torch.from_numpy(array.view(np.int16)).view(torch.bfloat16).to(torch.float32).numpy()
-    return array
 
 
 def wire_bytes(t: torch.Tensor) -> memoryview:

@@ -22,9 +22,11 @@ sums are bit-for-bit those of one plain loop.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
+import torch
 
 from rlps.parallel import parallel
 from rlps.v1 import parameter_server_pb2 as pb
@@ -32,6 +34,14 @@ from rlps.wire import Spec
 
 #: Elements per block of a blocked loop: a float64 block stays in the L2 cache.
 BLOCK = 1 << 16
+
+
+def as_numeric(array: np.ndarray, spec: Spec) -> np.ndarray:
+    """A wire array as NumPy can compute with it: itself, or float32 values for bfloat16
+    (stored as uint16 words; NumPy has no bfloat16)."""
+    if spec.dtype == pb.BFLOAT16:
+        return torch.from_numpy(array.view(np.int16)).view(torch.bfloat16).to(torch.float32).numpy()
+    return array
 
 
 def all_finite(a: np.ndarray) -> bool:
@@ -55,13 +65,57 @@ def all_finite(a: np.ndarray) -> bool:
     return all(parallel(flat.size, check))
 
 
+@dataclass(frozen=True)
+class Run:
+    """Consecutive tensors of a push that also lie consecutively in the layout, with one dtype
+    and role: folded and checked as one flat array (a network's 13 tensors are one run)."""
+
+    byte_offset: int   # in the push's payload
+    elem_offset: int   # in the flat sums (layout order)
+    numel: int
+    dtype: int
+    parameter: bool
+
+    def values(self, payload) -> np.ndarray:
+        """This run's elements in the payload, as NumPy can compute with them (no copy, except
+        bfloat16, which becomes float32)."""
+        spec = Spec("", self.dtype, (self.numel,))
+        arr = np.frombuffer(payload, spec.numpy_dtype, self.numel, self.byte_offset)
+        return as_numeric(arr, spec)
+
+
+def plan(specs: Sequence[Spec], offsets: Mapping[str, int] | None = None) -> list[Run]:
+    """The runs of a payload with these specs (in its order). With the layout's element
+    offsets, a run must also be consecutive there (for folding); without, consecutive tensors
+    of one dtype form a run (for checking)."""
+    runs: list[Run] = []
+    pos = elem = 0
+    for sp in specs:
+        elem, param = (offsets[sp.name] if offsets is not None else elem), sp.role == pb.PARAMETER
+        last = runs[-1] if runs else None
+        if last and last.dtype == sp.dtype and (offsets is None or (
+                last.parameter == param and last.elem_offset + last.numel == elem)):
+            runs[-1] = Run(last.byte_offset, last.elem_offset, last.numel + sp.numel, sp.dtype, last.parameter)
+        else:
+            runs.append(Run(pos, elem, sp.numel, sp.dtype, param))
+        pos += sp.nbytes
+        if offsets is None:
+            elem += sp.numel
+    return runs
+
+
 class RoundSums:
     def __init__(self, specs: Sequence[Spec], weighted: bool):
         self.specs = list(specs)
         self.weighted = weighted
-        self.s0 = {s.name: np.zeros(s.numel, np.float64) for s in specs}
-        self.s1 = {s.name: np.zeros(s.numel, np.float64) for s in specs
-                   if weighted and s.role == pb.PARAMETER}
+        self.offsets: dict[str, int] = {}
+        total = 0
+        for sp in self.specs:
+            self.offsets[sp.name] = total
+            total += sp.numel
+        self.s0 = np.zeros(total, np.float64)
+        # S1 over the whole layout (its STATISTIC part stays unused): one flat array like S0.
+        self.s1 = np.zeros(total, np.float64) if weighted else None
         self.a_ref: float | None = None
         self.count = 0
 
@@ -69,16 +123,27 @@ class RoundSums:
         self.a_ref = None
         self.count = 0  # the next fold overwrites instead of adding: no fill pass needed
 
+    def plan(self, specs: Sequence[Spec]) -> list[Run]:
+        """How a push with these specs (in its order) maps onto the sums."""
+        return plan(specs, self.offsets)
+
+    def fold_payload(self, payload, runs: Sequence[Run], score: float) -> None:
+        """Add one validated push, given as its payload bytes and plan."""
+        self._fold([(r.values(payload), r.elem_offset, r.parameter) for r in runs], score)
+
     def fold(self, values: Mapping[str, np.ndarray], score: float) -> None:
-        """Add one validated update (float32/float64/float16 arrays; bfloat16 as float32)."""
+        """Add one validated update given tensor by tensor (float arrays; bfloat16 as float32)."""
+        self._fold([(np.asarray(values[sp.name]).reshape(-1), self.offsets[sp.name], sp.role == pb.PARAMETER)
+                    for sp in self.specs], score)
+
+    def _fold(self, parts: Sequence[tuple[np.ndarray, int, bool]], score: float) -> None:
         first = self.count == 0
         if first:
             self.a_ref = score
         delta = score - self.a_ref
-        for s in self.specs:
-            v = values[s.name].reshape(-1)
-            s0 = self.s0[s.name]
-            s1 = self.s1.get(s.name)
+        for v, off, parameter in parts:
+            s0 = self.s0[off:off + v.size]
+            s1 = self.s1[off:off + v.size] if self.s1 is not None and parameter else None
 
             def fold_range(lo: int, hi: int, v=v, s0=s0, s1=s1) -> None:
                 if first:
@@ -105,8 +170,9 @@ class RoundSums:
         for s in self.specs:
             if s.role != pb.PARAMETER:
                 continue
-            s0, dst = self.s0[s.name], out[s.name].reshape(-1)
-            s1 = self.s1.get(s.name) if alpha != 0.0 else None
+            off = self.offsets[s.name]
+            s0, dst = self.s0[off:off + s.numel], out[s.name].reshape(-1)
+            s1 = self.s1[off:off + s.numel] if self.s1 is not None and alpha != 0.0 else None
 
             @np.errstate(over="ignore")  # overflow to inf in a narrow dtype: Model.step refuses it
             def merge_range(lo: int, hi: int, s0=s0, s1=s1, dst=dst) -> None:
@@ -131,4 +197,5 @@ class RoundSums:
         return out
 
     def statistics(self) -> dict[str, np.ndarray]:
-        return {s.name: self.s0[s.name].reshape(s.shape) for s in self.specs if s.role == pb.STATISTIC}
+        return {s.name: self.s0[self.offsets[s.name]:self.offsets[s.name] + s.numel].reshape(s.shape)
+                for s in self.specs if s.role == pb.STATISTIC}

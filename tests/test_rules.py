@@ -129,3 +129,25 @@ def test_one_worker(name):
 def test_unknown_rule_is_refused():
     with pytest.raises(ValueError, match="unknown aggregator"):
         make_rule("median")
+
+
+def test_payload_runs_fold_like_tensor_by_tensor():
+    """A push in another order than the layout, with float32, float16 and float64 STATISTIC
+    tensors: folding its payload run by run equals folding it tensor by tensor."""
+    from rlps.wire import Spec, payload_views
+    from rlps.v1 import parameter_server_pb2 as pb
+
+    layout = [Spec("a", pb.FLOAT32, (3, 4)), Spec("b", pb.FLOAT32, (5,)), Spec("h", pb.FLOAT16, (6,)),
+              Spec("c", pb.FLOAT32, (2,)), Spec("n", pb.FLOAT64, (3,), pb.STATISTIC)]
+    order = [layout[i] for i in (1, 2, 0, 3, 4)]
+    rng = np.random.default_rng(0)
+    pushes = [{s.name: rng.standard_normal(s.shape).astype(s.numpy_dtype) for s in layout} for _ in range(3)]
+    by_tensor, by_run = RoundSums(layout, weighted=True), RoundSums(layout, weighted=True)
+    runs = by_run.plan(order)
+    assert [(r.byte_offset, r.numel) for r in runs] == [(0, 5), (20, 6), (32, 12), (80, 2), (88, 3)]
+    for i, p in enumerate(pushes):
+        by_tensor.fold(p, 10.0 + i)
+        by_run.fold_payload(b"".join(bytes(v) for v in payload_views(order, p)), runs, 10.0 + i)
+    assert by_tensor.s0.tobytes() == by_run.s0.tobytes() and by_tensor.s1.tobytes() == by_run.s1.tobytes()
+    for k, v in by_run.merged(0.3, 0.1).items():
+        assert v.tobytes() == by_tensor.merged(0.3, 0.1)[k].tobytes()
