@@ -164,6 +164,7 @@ class ParameterServerCore:
         self._staging_waiters: dict[str, Arrival] = {}
         self._initial_lock = asyncio.Lock()
         self._accepted_layouts: dict[tuple, list[Spec]] = {}
+        self._last_layout: tuple[list, list[Spec]] | None = None
         self._plans: dict[tuple, list] = {}
         self._release_event = asyncio.Event()
         self._timer: asyncio.TimerHandle | None = None
@@ -413,9 +414,12 @@ class ParameterServerCore:
         raise errors.InvalidUpdate(f"tensor {bad.name!r} has non-finite values", "non_finite")
 
     def _fold(self, specs: list[Spec], payload: memoryview, score: float) -> None:
-        runs = self._plans.get(tuple(specs))
-        if runs is None:
-            runs = self._plans[tuple(specs)] = self.sums.plan(specs)
+        runs = self._plans.get(id(specs))  # specs lists are kept in _accepted_layouts or built anew
+        if runs is None or runs[0] is not specs:
+            runs = self._plans[id(specs)] = (specs, self.sums.plan(specs))
+            if len(self._plans) > 32:
+                self._plans.pop(next(iter(self._plans)))
+        runs = runs[1]
         self.sums.fold_payload(payload, runs, score)
 
     def _validate_and_fold(self, specs: list[Spec], payload: memoryview, score: float) -> None:
@@ -660,6 +664,7 @@ class ParameterServerCore:
     def _set_layout(self, specs: list[Spec]) -> None:
         self.model.set_layout(specs)
         self._accepted_layouts = {}
+        self._last_layout = None
         self._plans: dict[tuple, list] = {}
         self.sums = RoundSums(specs, weighted=self.rule.scored)
         nbytes = sum(s.nbytes for s in specs)
@@ -682,12 +687,17 @@ class ParameterServerCore:
     def _check_push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
         """The push's specs (in its order), each equal to the run's (a layout seen before
         is looked up: every push of a run names the same tensors)."""
+        last = self._last_layout
+        if last is not None and len(last[0]) == len(tensors) and all(a == b for a, b in zip(last[0], tensors)):
+            return last[1]  # the same specs as the previous push (compared in C, field by field)
         key = tuple((t.name, t.dtype, tuple(t.shape), t.role) for t in tensors)
         specs = self._accepted_layouts.get(key)
         if specs is None:
             specs = self._check_new_push_specs(tensors)
             if len(self._accepted_layouts) < 16:
                 self._accepted_layouts[key] = specs
+        self._last_layout = ([pb.TensorSpec(name=t.name, dtype=t.dtype, shape=t.shape, role=t.role)
+                              for t in tensors], specs)
         return specs
 
     def _check_new_push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:

@@ -75,6 +75,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         self.metrics = core.metrics
         self._expected = f"Bearer {token}".encode() if token else None
         self.chunk_bytes = chunk_bytes
+        self._children: dict = {}
 
     # ------------------------------------------------------------------ helpers
     def _authorize(self, context: grpc.aio.ServicerContext) -> None:
@@ -92,8 +93,13 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             context.set_trailing_metadata((("rlps-reason", e.reason),))
 
     def _count(self, method: str, code: grpc.StatusCode, t0: float) -> None:
-        self.metrics.grpc_requests.labels(method, code.name).inc()
-        self.metrics.grpc_latency.labels(method).observe(time.monotonic() - t0)
+        key = (method, code)
+        children = self._children.get(key)
+        if children is None:  # labels() takes a lock and builds a key: once per (method, code)
+            children = self._children[key] = (self.metrics.grpc_requests.labels(method, code.name),
+                                              self.metrics.grpc_latency.labels(method))
+        children[0].inc()
+        children[1].observe(time.monotonic() - t0)
 
     # ------------------------------------------------------------------- calls
     @_handled("Join")
