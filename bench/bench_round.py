@@ -1,9 +1,11 @@
 """Round benchmark (issue 8): one synchronous round of k workers, rlps next to Ray and gloo.
 
-    .venv/bin/python bench/bench_round.py                  # full grid, ~15 min
-    .venv/bin/python bench/bench_round.py --quick          # 9k and 750k, k = 2 and 4, ~2 min
+    .venv/bin/python bench/bench_round.py                  # full grid + large k, ~22 min
+    .venv/bin/python bench/bench_round.py --quick          # 9k and 750k, k = 2 and 4, ~2 min (+ large k)
     .venv/bin/python bench/bench_round.py --sizes 9k,10M --workers 2,8 --rounds 20 \
         --systems rlps,ray --out /tmp/round.jsonl
+    .venv/bin/python bench/bench_round.py --only-large-k --systems rlps   # k = 256 only, rlps: ~1 min
+    .venv/bin/python bench/bench_round.py --no-large-k ...                # the grid only
 
 Run it on an otherwise idle machine: every system shares the same cores (this
 machine has 2), so anything else running shows up in the numbers. The load
@@ -58,10 +60,59 @@ Memory: a cell whose estimated peak (calibrated on this machine, see
 moment, less 1 GB; ``--mem-budget-gb``) is skipped and printed as "—". The
 measured peak (drop of MemAvailable during the cell) is in the JSON.
 
+Large k (after the grid; ``--large-k K``, default 256, ``--no-large-k`` or
+``--large-k 0`` skips it, ``--only-large-k`` runs nothing else): K workers on
+one small model (``--large-k-size``, default 9k = 9,669 float32 parameters),
+3 warm-up and 20 measured rounds (``--large-k-warmup``, ``--large-k-rounds``),
+the same round definition as above, only the rlps and ray systems:
+
+* **rlps tcp / rlps shm**: ``rlps server --aggregator sum --optimizer sgd
+  --workers K --barrier-timeout 600`` in its own process; K clients
+  ``rlps.ParameterServerClient(session=True, shm=False|True, recycle=True)``
+  (plus ``--client-kwargs``), each in its own thread, spread over
+  ``--large-k-procs`` worker processes (default 8, i.e. 8 × 32 threads). Per
+  round each does ``w = client.exchange(v, grad, reward=1.0, loss=1.0, ...)``.
+  Before the start signal every client has joined and pulled version 0 (which
+  opens its session); the first exchange of every worker (its first push, and
+  for shm the first mapping of its segment by the server) is in warm-up round
+  0. Each client has its own TCP connection, as K separate workers would:
+  without ``grpc.use_local_subchannel_pool`` gRPC core makes the channels of a
+  process with equal target and arguments share one subchannel (one
+  connection), so the harness adds that channel argument in its own worker
+  processes (``--large-k-shared-connections`` keeps the sharing). The
+  server's established connections are counted and recorded.
+  Why 8 processes × 32 threads: K processes would not fit (each ~90 MB and a
+  Python start-up; on 2 cores 256 runnable processes bury the server in
+  scheduling), and one process cannot drive K clients (each exchange costs
+  the sync gRPC client ~1-1.5 ms of CPU in three threads: the caller, the
+  request-iterator consumer and the channel's spin thread, all under one
+  GIL). Measured at K = 256 on this (loaded) machine, the clients' CPU per
+  round was lowest around 8 processes (2/4/8/16/32 processes: 425/362/317/
+  368/398 ms) and the round time with it. Even so the clients need more CPU
+  per round than the server (the table prints both), and on 2 cores the two
+  share the CPUs: the round time is an upper bound of what the server alone
+  needs, and "server CPU/round" (utime + stime of the server process over the
+  measured rounds, sampled every 10 ms from /proc) is the server's own cost,
+  "busy" that CPU over the wall time of those rounds. Also printed: the
+  server's peak RSS (VmHWM from /proc/<pid>/status), the set-up time (spawn,
+  K joins, first pulls) and, in the JSON, the worker processes' CPU and RSS.
+  RLIMIT_NOFILE is raised towards 4K + 4096 (soft up to hard) for all
+  children. ``--large-k-profile DIR`` records the server with py-spy (raw
+  format) during each rlps cell.
+* **ray**: the same Ray parameter-server example with K DataWorker actors on
+  ``ray.init(num_cpus=K + 2)``: one Python process per actor (~43 MB each as
+  measured: 2.3 GB at K = 32, 5.0 GB at K = 96, 13.3 GB at 256), started at
+  Ray's startup concurrency (the cores: 2 here), 220-260 s for 256 actors on this
+  machine. If the actors are not all up within ``--large-k-ray-startup``
+  seconds (default 400), or the memory estimate exceeds the budget, the cell is
+  skipped and printed as "—" with the reason. The raylet's repeated
+  "worker processes have been started" warnings are counted, not printed.
+
 Output: one table per P (printed when its last k is done), and JSON lines, one
 record per (system, variant, P, k) with median_ms, p90_ms, rounds and the TCP
 figures, written to ``--out`` (default bench/results/round.jsonl, overwritten
-at the start, appended to as cells finish).
+at the start, appended to as cells finish); the large-k records carry
+``"section": "large_k"`` and the server/worker CPU, RSS and connection figures.
 """
 
 from __future__ import annotations
@@ -523,16 +574,31 @@ def run_rlps(cell: Cell, kwargs: dict, timeout: float) -> None:
 
 
 # ----------------------------------------------------------------------------- ray
-def run_ray(cell: Cell, timeout: float) -> None:
+def run_ray(cell: Cell, timeout: float, startup_timeout: float | None = None) -> None:
     import logging
 
     import ray
 
     p, k = cell.p, cell.k
     b = 4 * p
+    # With many actors the raylet warns, again and again, that it starts more worker processes than
+    # its startup concurrency (the cores); the driver prints those from a thread: count them instead.
+    import ray._private.worker as ray_worker
+
+    printer = getattr(ray_worker, "print_to_stdstream", None)
+    hushed = [0]
+
+    def quiet(data, *args, **kwargs):
+        lines = [ln for ln in data.get("lines", []) if "worker processes have been started" not in str(ln)]
+        hushed[0] += len(data.get("lines", [])) - len(lines)
+        if lines:
+            printer({**data, "lines": lines}, *args, **kwargs)
+
     store = int(max(1 * GB, min(0.6 * shm_free(), (2 * k + 4) * b + 0.5 * GB)))
     ray.init(num_cpus=k + 2, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
              object_store_memory=store)
+    if printer is not None:  # looked up at each call: patching after init is in time
+        ray_worker.print_to_stdstream = quiet
     try:
         spec = layout(p)
 
@@ -566,7 +632,17 @@ def run_ray(cell: Cell, timeout: float) -> None:
         workers = [DataWorker.remote(spec, 1e-4 * (i + 1)) for i in range(k)]
         deadline = time.monotonic() + timeout
         current = ps.get_weights.remote()
-        ray.get([current, *[w.__ray_ready__.remote() for w in workers]], timeout=timeout)
+        t_start = time.monotonic()
+        try:
+            ray.get([current, *[w.__ray_ready__.remote() for w in workers]],
+                    timeout=startup_timeout if startup_timeout is not None else timeout)
+        except ray.exceptions.GetTimeoutError:
+            cell.status = "skipped"
+            ready = len(ray.wait([w.__ray_ready__.remote() for w in workers], num_returns=k, timeout=1)[0])
+            cell.extra["reason"] = (f"only {ready} of {k} actors were up after {time.monotonic() - t_start:.0f} s "
+                                    f"(startup limit {startup_timeout or timeout:.0f} s)")
+            return
+        cell.extra["startup_seconds"] = round(time.monotonic() - t_start, 1)
         done = []
         for _ in range(cell.warmup + cell.rounds):
             grads = [w.compute_gradients.remote(current) for w in workers]
@@ -578,6 +654,10 @@ def run_ray(cell: Cell, timeout: float) -> None:
         del current, grads
     finally:
         ray.shutdown()
+        if printer is not None:
+            ray_worker.print_to_stdstream = printer
+        if hushed[0]:
+            cell.extra["raylet_pool_warnings"] = hushed[0]
 
 
 # ----------------------------------------------------------------------------- gloo
@@ -624,6 +704,266 @@ def run_gloo(cell: Cell, timeout: float) -> None:
     finally:
         stop_processes(procs)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- large k
+def proc_cpu_seconds(pid: int) -> float:
+    """utime + stime of a process (all its threads), in seconds; 0 once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def established(port: int) -> int:
+    """Established TCP connections whose local port is `port` (the server's side of each connection)."""
+    n = 0
+    for path in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(path) as f:
+                next(f)
+                for line in f:
+                    cols = line.split()
+                    if cols[3] == "01" and int(cols[1].rsplit(":", 1)[1], 16) == port:
+                        n += 1
+        except (OSError, StopIteration):
+            pass
+    return n
+
+
+def raise_fd_limit(want: int) -> tuple[int, int]:
+    """Raise the soft RLIMIT_NOFILE towards `want` (inherited by every child); returns (soft, hard)."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < want:
+        new = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+        except (ValueError, OSError):
+            pass
+    return resource.getrlimit(resource.RLIMIT_NOFILE)
+
+
+class CpuSampler:
+    """Samples the CPU seconds of a few processes every `every` s, to read them back at any time."""
+
+    def __init__(self, groups: dict[str, list[int]], every: float = 0.01):
+        self.groups = groups
+        self.t: list[float] = []
+        self.cpu: dict[str, list[float]] = {g: [] for g in groups}
+        self._stop = threading.Event()
+        self._sample()
+        self._th = threading.Thread(target=self._run, args=(every,), daemon=True)
+        self._th.start()
+
+    def _sample(self) -> None:
+        self.t.append(time.monotonic())
+        for g, pids in self.groups.items():
+            self.cpu[g].append(sum(proc_cpu_seconds(q) for q in pids))
+
+    def _run(self, every: float) -> None:
+        while not self._stop.wait(every):
+            self._sample()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._th.join(2)
+        self._sample()
+
+    def between(self, group: str, t0: float, t1: float) -> float:
+        """CPU seconds the group used between t0 and t1 (interpolated; ticks are 10 ms)."""
+        t, c = np.asarray(self.t), np.asarray(self.cpu[group])
+        return float(np.interp(t1, t, c) - np.interp(t0, t, c))
+
+
+def _large_k_proc(address: str, first: int, count: int, p: int, total: int, kwargs: dict, local_pool: bool,
+                  out, go, wait_s: float) -> None:
+    """One worker process holding `count` clients (workers first .. first+count-1), one thread each."""
+    try:
+        import rlps.client
+        from rlps import ParameterServerClient
+
+        if local_pool:
+            # gRPC core shares one subchannel (one TCP connection) between the channels of a
+            # process that have the same target and arguments: without this, the 32 clients
+            # of a process would multiplex one connection, unlike 32 separate workers.
+            rlps.client.CLIENT_OPTIONS = [*rlps.client.CLIENT_OPTIONS, ("grpc.use_local_subchannel_pool", 1)]
+        start = threading.Event()
+        done: dict[int, list[float]] = {}
+        setup: dict[int, float] = {}
+        lock = threading.Lock()
+        ready = threading.Semaphore(0)
+
+        def worker(i: int) -> None:
+            c = None
+            try:
+                t0 = time.monotonic()
+                grad = tensors(p, 1e-4 * (i + 1))
+                c = ParameterServerClient(address, name=f"bench-{i}", **kwargs)
+                init = tensors(p, 0.0)
+                info = c.join(init)
+                if i == 0 and info.needs_initial_weights:
+                    c.propose_initial(init)
+                del init
+                v = c.pull(0).version  # opens the session (when on): set-up is done before the start
+                with lock:
+                    setup[i] = time.monotonic() - t0
+                ready.release()
+                if not start.wait(wait_s):
+                    raise TimeoutError("no start signal")
+                mine = []
+                for _ in range(total):
+                    w = c.exchange(v, grad, reward=1.0, loss=1.0, num_samples=1, kind="gradient", env_steps=0)
+                    t1 = time.monotonic()
+                    if w.version != v + 1:
+                        raise RuntimeError(f"worker {i}: pushed for {v}, got version {w.version}")
+                    v = w.version
+                    mine.append(t1)
+                with lock:
+                    done[i] = mine
+            except BaseException:  # noqa: BLE001 - reported to the harness
+                out.put(("error", i, traceback.format_exc()))
+                ready.release()
+            finally:
+                if c is not None:
+                    try:
+                        if i in done:
+                            c.leave()
+                    except Exception:  # noqa: BLE001 - the run is over
+                        pass
+                    c.close()
+
+        threads = [threading.Thread(target=worker, args=(first + j,), name=f"bench-{first + j}", daemon=True)
+                   for j in range(count)]
+        for t in threads:
+            t.start()
+        for _ in threads:
+            ready.acquire()
+        if len(setup) < count:
+            return  # a thread reported its error
+        out.put(("ready", first, max(setup.values()), threading.active_count()))
+        if not go.wait(wait_s):
+            raise TimeoutError("no start signal")
+        start.set()
+        for t in threads:
+            t.join()
+        if len(done) == count:
+            out.put(("done", first, [done[first + j] for j in range(count)], peak_rss_bytes()))
+    except BaseException:  # noqa: BLE001 - reported to the harness
+        out.put(("error", first, traceback.format_exc()))
+
+
+def run_rlps_large(cell: Cell, kwargs: dict, procs_n: int, local_pool: bool, setup_timeout: float,
+                   timeout: float, profile: str | None = None) -> None:
+    """k workers as procs_n processes × k/procs_n threads against one `rlps server` (see the docstring)."""
+    ctx = mp.get_context("spawn")
+    k = cell.k
+    server = Server(k, barrier_timeout=600)
+    procs, spy = [], None
+    per = [k // procs_n + (1 if j < k % procs_n else 0) for j in range(procs_n)]
+    firsts = [sum(per[:j]) for j in range(procs_n)]
+    try:
+        out, go = ctx.Queue(), ctx.Event()
+        total = cell.warmup + cell.rounds
+        t0 = time.monotonic()
+        procs = [ctx.Process(target=_large_k_proc, args=(server.address, f, n, cell.p, total, kwargs, local_pool,
+                                                          out, go, setup_timeout + timeout), daemon=True)
+                 for f, n in zip(firsts, per) if n]
+        for q in procs:
+            q.start()
+        ready = collect(out, procs, "ready", len(procs), time.monotonic() + setup_timeout)
+        setup_s = time.monotonic() - t0
+        conns = established(server.port)
+        sampler = CpuSampler({"server": [server.proc.pid], "workers": [q.pid for q in procs]})
+        if profile:
+            spy = subprocess.Popen([str(Path(sys.executable).with_name("py-spy")), "record", "--pid",
+                                    str(server.proc.pid), "--rate", "100", "--format", "raw", "--output", profile,
+                                    "--nonblocking"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            time.sleep(1.0)
+        go.set()
+        done_msgs = collect(out, procs, "done", len(procs), time.monotonic() + timeout)
+        sampler.stop()
+        done = [d for m in done_msgs for d in m[2]]
+        for q in procs:
+            q.join(30)
+        summarize(cell, round_durations(done, cell.warmup))
+        n = min(len(d) for d in done)
+        last = [max(d[v] for d in done) for v in range(n)]
+        w0, w1 = last[max(cell.warmup, 1) - 1], last[n - 1]
+        rounds = n - max(cell.warmup, 1)
+        server_cpu = sampler.between("server", w0, w1)
+        cell.extra.update(
+            section="large_k", client_kwargs=kwargs, procs=len(procs), threads_per_proc=max(per),
+            local_subchannel_pool=local_pool, server_connections=conns, setup_seconds=round(setup_s, 1),
+            slowest_client_setup_seconds=round(max(m[2] for m in ready), 2),
+            worker_threads_per_proc=max(m[3] for m in ready),
+            server_peak_rss_gb=server.peak_rss() / GB, worker_peak_rss_gb=max(m[3] for m in done_msgs) / GB,
+            server_cpu_ms_per_round=server_cpu / rounds * 1000,
+            server_busy=server_cpu / (w1 - w0),
+            workers_cpu_ms_per_round=sampler.between("workers", w0, w1) / rounds * 1000)
+        if profile:
+            cell.extra["py_spy_raw"] = profile
+    except BaseException as e:
+        tail = server.stderr_tail(1500)
+        raise RuntimeError(f"{e}\n-- server stderr (tail):\n{tail}" if tail else str(e)) from e
+    finally:
+        if spy is not None:
+            spy.send_signal(2)
+            try:
+                spy.wait(20)
+            except subprocess.TimeoutExpired:
+                spy.kill()
+                spy.wait(5)
+        stop_processes(procs)
+        server.close()
+        left = remove_shm_left_by({server.proc.pid, *(q.pid for q in procs if q.pid)})
+        if left:
+            cell.extra["shm_segments_left"] = len(left)
+            SHM_LEFT.append(len(left))
+
+
+def estimate_large_bytes(system: str, p: int, k: int, procs_n: int) -> float:
+    """Peak memory of a large-k cell, rounded up from drops of MemAvailable on this machine: rlps ~0.45 GB
+    for the server (VmHWM; torch is imported for the optimizer) and ~90 MB per worker process of 32 clients;
+    ray ~0.95 GB plus ~43 MB per actor process (2.3 GB at k = 32, 5.0 GB at k = 96)."""
+    b = 4.0 * p
+    if system == "rlps":
+        return 0.5 * GB + 11 * b + procs_n * 0.15 * GB + k * (3e6 + 3 * b)
+    return 1.0 * GB + k * 0.05 * GB + (3 * k + 6) * b
+
+
+def print_large_table(p: int, k: int, cells: list[Cell], procs_n: int) -> None:
+    per = -(-k // procs_n)
+    print(f"\n== large k: P = {p:,} ({size_name(p)}), k = {k} ({procs_n} processes × {per} client threads)   "
+          f"load average {loadavg()}")
+    print("   per round, release to release (ms); server = the rlps server process over the measured rounds")
+    cols = ["system", "median ms", "p90 ms", "rounds", "set-up s", "server VmHWM", "server CPU/round", "busy",
+            "workers CPU/round"]
+    rows = []
+    for c in cells:
+        ok = c.status == "ok"
+        e = c.extra
+        rlps = ok and c.system == "rlps"
+        rows.append([
+            c.label, f"{c.median_ms:.1f}" if ok else fmt(c), f"{c.p90_ms:.1f}" if ok else fmt(c),
+            str(len(e.get("durations_ms", []))) if ok else "",
+            f"{e.get('setup_seconds', e.get('startup_seconds', float('nan'))):.0f}" if ok else "",
+            f"{e['server_peak_rss_gb'] * 1000:.0f} MB" if rlps else "",
+            f"{e['server_cpu_ms_per_round']:.1f} ms" if rlps else "",
+            f"{100 * e['server_busy']:.0f} %" if rlps else "",
+            f"{e['workers_cpu_ms_per_round']:.1f} ms" if rlps else ""])
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
+    print("  " + "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cols, widths))))
+    for r in rows:
+        print("  " + "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))))
+    for c in cells:
+        if c.status != "ok":
+            print(f"   {c.label}: {c.status}: {c.extra.get('reason') or c.extra.get('error', '')[-300:]}")
+    sys.stdout.flush()
+
 
 
 # ----------------------------------------------------------------------------- driver
@@ -687,6 +1027,46 @@ def print_table(p: int, ks: list[int], cells: dict, labels: list[str], rlps_labe
     sys.stdout.flush()
 
 
+def run_large_k(a, k: int, systems: list[str], run, record) -> None:
+    """The large-k section: rlps tcp, rlps shm and Ray with k workers on one small model."""
+    p = parse_size(a.large_k_size)
+    procs_n = max(1, min(a.large_k_procs, k))
+    warm, rounds = max(1, a.large_k_warmup), a.large_k_rounds
+    soft, hard = raise_fd_limit(4 * k + 4096)
+    print(f"\n# large k: k = {k}, P = {p:,}, {procs_n} worker processes; RLIMIT_NOFILE {soft}/{hard}, "
+          f"threads-max {open('/proc/sys/kernel/threads-max').read().strip()}", flush=True)
+    setup_timeout = 120 + 1.0 * k
+    timeout = 120 + (warm + rounds) * max(5.0, 0.1 * k)
+    cells = []
+    if "rlps" in systems:
+        base = {"session": True, "recycle": True, **a.client_kwargs}
+        if a.large_k_profile:
+            Path(a.large_k_profile).mkdir(parents=True, exist_ok=True)
+        for variant, shm_on in (("tcp", False), ("shm", True)):
+            kw = {**base, "shm": shm_on}
+            prof = (os.path.join(a.large_k_profile, f"server-{variant}-k{k}.raw") if a.large_k_profile else None)
+            c = run(Cell("rlps", variant, p, k, rounds=rounds, warmup=warm),
+                    lambda c, kw=kw, prof=prof: run_rlps_large(c, kw, procs_n, not a.large_k_shared_connections,
+                                                                setup_timeout, timeout, prof),
+                    est=estimate_large_bytes("rlps", p, k, procs_n))
+            if c.status == "ok":
+                e = c.extra
+                print(f"    server VmHWM {e['server_peak_rss_gb'] * 1000:.0f} MB, CPU "
+                      f"{e['server_cpu_ms_per_round']:.1f} ms/round ({100 * e['server_busy']:.0f} % busy), workers CPU "
+                      f"{e['workers_cpu_ms_per_round']:.1f} ms/round, {e['server_connections']} connections, "
+                      f"set-up {e['setup_seconds']:.0f} s", flush=True)
+            cells.append(c)
+            record(c, None)
+    if "ray" in systems:
+        c = run(Cell("ray", "", p, k, rounds=rounds, warmup=warm),
+                lambda c: run_ray(c, a.large_k_ray_startup + timeout, startup_timeout=a.large_k_ray_startup),
+                est=estimate_large_bytes("ray", p, k, procs_n))
+        c.extra["section"] = "large_k"
+        cells.append(c)
+        record(c, None)
+    print_large_table(p, k, cells, procs_n)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -703,11 +1083,33 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="9k and 750k, k = 2,4, 20 rounds (~2 min)")
     ap.add_argument("--mem-budget-gb", type=float, help="skip cells estimated above this (default: 85%% of "
                                                         "MemAvailable less 1 GB, at each cell)")
+    lk = ap.add_argument_group("large k (one more section after the grid)")
+    lk.add_argument("--large-k", type=int, default=256, metavar="K",
+                    help="workers of the large-k section (default 256; 0 skips it)")
+    lk.add_argument("--no-large-k", action="store_true", help="skip the large-k section")
+    lk.add_argument("--only-large-k", action="store_true", help="run only the large-k section (no grid)")
+    lk.add_argument("--large-k-size", default="9k", help="model of the large-k section (default 9k)")
+    lk.add_argument("--large-k-procs", type=int, default=8,
+                    help="worker processes the K rlps clients are spread over, one thread each (default 8)")
+    lk.add_argument("--large-k-rounds", type=int, default=20, help="measured rounds (default 20)")
+    lk.add_argument("--large-k-warmup", type=int, default=3, help="warm-up rounds (default 3)")
+    lk.add_argument("--large-k-shared-connections", action="store_true",
+                    help="let the clients of a process share gRPC's subchannel (one TCP connection per process) "
+                         "instead of one connection per client")
+    lk.add_argument("--large-k-ray-startup", type=float, default=400,
+                    help="seconds Ray may take to start the K actors before its cell is skipped (default 400)")
+    lk.add_argument("--large-k-profile", metavar="DIR",
+                    help="py-spy record (raw) of the rlps server during each large-k rlps cell, into DIR")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "round.jsonl"), help="JSON lines file")
     a = ap.parse_args()
 
     sizes = [parse_size(s) for s in (a.sizes or ("9k,750k" if a.quick else ",".join(SIZES))).split(",")]
     ks = [int(s) for s in (a.workers or ("2,4" if a.quick else "2,4,8")).split(",")]
+    if a.only_large_k:
+        sizes = []
+    large_k = 0 if a.no_large_k else a.large_k
+    if a.only_large_k and not large_k:
+        ap.error("--only-large-k with the large-k section off")
     systems = [s.strip() for s in a.systems.split(",") if s.strip()]
     bad = set(systems) - set(SYSTEMS)
     if bad:
@@ -753,8 +1155,8 @@ def main() -> None:
         out_file.write(json.dumps(rec) + "\n")
         out_file.flush()
 
-    def run(c: Cell, fn) -> Cell:
-        est = estimate_bytes(c.system, c.variant, c.p, c.k)
+    def run(c: Cell, fn, est: float | None = None) -> Cell:
+        est = estimate_bytes(c.system, c.variant, c.p, c.k) if est is None else est
         budget = a.mem_budget_gb * GB if a.mem_budget_gb else 0.85 * mem_available() - 1 * GB
         c.extra["mem_estimate_gb"] = round(est / GB, 2)
         if est > budget:
@@ -775,6 +1177,8 @@ def main() -> None:
         finally:
             c.extra["mem_peak_gb"] = round(watch.stop(), 2)
             c.extra["cell_seconds"] = round(time.monotonic() - t0, 1)
+        if c.status == "skipped":
+            print(f"  {c.label:<9} P={size_name(c.p):<5} k={c.k}: skipped ({c.extra.get('reason', '')})", flush=True)
         if c.status == "ok":
             print(f"  {c.label:<9} P={size_name(c.p):<5} k={c.k}: median {c.median_ms:9.2f} ms  p90 "
                   f"{c.p90_ms:9.2f} ms  ({c.rounds} rounds, {c.extra['cell_seconds']:.0f} s, "
@@ -816,6 +1220,8 @@ def main() -> None:
                     cells[("gloo", k)] = c
                     record(c, tcp)
             print_table(p, ks, cells, labels, rlps_labels, tcps, systems)
+        if large_k and ({"rlps", "ray"} & set(systems)):
+            run_large_k(a, large_k, systems, run, record)
     finally:
         out_file.close()
     if SHM_LEFT:
