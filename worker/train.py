@@ -237,6 +237,8 @@ class Run:
     def _start_workers(self, address: str) -> None:
         argv = worker_argv(self.args)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env.setdefault(var, "1")  # N workers share this machine's cores: no thread pools each
         for i in range(self.args.workers):
             log = open(self.dir / f"worker-{i}.log", "w")
             cmd = [sys.executable, "-m", "rlps.cli", "worker", "--server", address, "--name", f"worker-{i}",
