@@ -92,8 +92,8 @@ class Model:
         else:
             self.optimizer = torch.optim.SGD(params, lr=self.lr)
         self.version = version
-        self.update_buffers = {
-            s.name: np.empty(s.shape, np.float32 if s.dtype == pb.BFLOAT16 else s.numpy_dtype)
+        self.update_buffers = {  # filled now so that the first merge does not page-fault
+            s.name: np.zeros(s.shape, np.float32 if s.dtype == pb.BFLOAT16 else s.numpy_dtype) + 0
             for s, _ in self.parameters()}
         self.release()
 

@@ -113,9 +113,11 @@ class RoundSums:
         for sp in self.specs:
             self.offsets[sp.name] = total
             total += sp.numel
-        self.s0 = np.zeros(total, np.float64)
+        # Filled now, not np.zeros: zeros are mapped lazily and the first fold would pay a
+        # page fault per 4 KiB (0.1-0.3 s for a 40 MB model, measured) inside a round.
+        self.s0 = np.full(total, 0.0)
         # S1 over the whole layout (its STATISTIC part stays unused): one flat array like S0.
-        self.s1 = np.zeros(total, np.float64) if weighted else None
+        self.s1 = np.full(total, 0.0) if weighted else None
         self.a_ref: float | None = None
         self.count = 0
 
