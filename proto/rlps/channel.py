@@ -2,6 +2,48 @@
 
 Client and server import their options from here so that message limits,
 keepalives and flow control cannot drift apart.
+
+Flow control (grpcio 1.86.0; read in grpc/grpc at v1.86.0, the sources the
+grpcio sdist carries):
+
+* include/grpc/impl/channel_arg_names.h names the arguments used below.
+* src/core/ext/transport/chttp2/transport/chttp2_transport.cc (read_channel_args)
+  turns `grpc.http2.lookahead_bytes` into the SETTINGS_INITIAL_WINDOW_SIZE we
+  announce, i.e. the per-stream receive window, and `grpc.http2.bdp_probe`
+  (default on) into the transport's BDP estimator.
+* src/core/ext/transport/chttp2/transport/flow_control.cc: with BDP probing on,
+  TransportFlowControl::PeriodicUpdate replaces that window with
+  max(4 MiB, 2 x estimated BDP), rounded up to a power of two, and the maximum
+  frame size with the same figure (16 KiB .. 16 MiB). The window only shrinks
+  under memory pressure, and Python cannot give a server a memory quota
+  (`grpc.resource_quota` is a pointer argument, see
+  src/python/grpcio/grpc/_cython/_cygrpc/arguments.pyx.pxi; the default quota in
+  src/core/lib/resource_quota/memory_quota.h is unlimited), so the pressure
+  stays 0: every push that waits for its turn could park 4-16 MiB in the server.
+  So lookahead_bytes only holds with BDP probing off.
+* Same file, StreamFlowControl::DesiredAnnounceSize: a stream whose reader is
+  waiting for a message gets up to min(bytes still missing, 1 MiB) of window
+  beyond the initial one (kMaxWindowDelta in flow_control.h); a stream nobody
+  reads gets none. A small initial window therefore costs a stream that is
+  being read little, and caps one that is not.
+* src/core/lib/event_engine/posix_engine/posix_endpoint.cc (FinishEstimate,
+  MaybeMakeReadSlices): each connection's read buffer target doubles whenever a
+  read fills 80 % of it and is preallocated for the next read, so every
+  connection that once streamed a model at full speed keeps megabytes of read
+  slices; only `grpc.experimental.tcp_max_read_buffer_size` bounds it (read in
+  src/core/lib/event_engine/posix_engine/tcp_socket_utils.cc; the iomgr
+  endpoint, src/core/lib/iomgr/tcp_posix.cc, honours it too). The
+  tcp_min/max_read_chunk_size arguments are stored but unused by that endpoint.
+* Not used: `grpc.http2.write_buffer_size` only applies to messages sent with
+  GRPC_WRITE_BUFFER_HINT, which Python never sets (chttp2_transport.cc,
+  send_message_locked); `grpc.max_concurrent_streams` limits streams per
+  connection, and every worker has its own connection with one stream;
+  `grpc.http2.max_frame_size` made no measurable difference (1 MiB, 16 MiB - 1).
+
+Measured with bench/bench_server.py (docs/benchmarks.md has the figures and the command).
+With BDP probing the server's peak grows with k (4.7 GB at k = 256); with the
+window fixed at 64 KiB and the read buffer at 256 KiB the pushes of 256
+workers cost the server what 2 do, at the same single-stream throughput.
 """
 
 from __future__ import annotations
@@ -14,6 +56,11 @@ from rlps.wire import CHUNK_LIMIT
 #: the GiB range is what Flower users end up doing).
 MAX_MESSAGE_BYTES: int = CHUNK_LIMIT + 4 * 1024 * 1024
 
+#: Per-stream receive window (HTTP/2 SETTINGS_INITIAL_WINDOW_SIZE) of both sides.
+STREAM_WINDOW_BYTES: int = 64 * 1024
+#: Upper bound of a connection's preallocated TCP read buffer.
+READ_BUFFER_BYTES: int = 256 * 1024
+
 _COMMON: list[tuple[str, int]] = [
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
@@ -23,8 +70,15 @@ _COMMON: list[tuple[str, int]] = [
     ("grpc.keepalive_timeout_ms", 20_000),
     ("grpc.keepalive_permit_without_calls", 1),
     ("grpc.http2.max_pings_without_data", 0),
-    # Large windows: a 4 MiB chunk should not stall on HTTP/2 flow control.
-    ("grpc.http2.bdp_probe", 1),
+    # Fixed windows instead of BDP-probed ones (see above): a push waiting for its
+    # turn parks at most 64 KiB in the server, so memory stays flat in the number of
+    # workers; a stream being read still gets up to 1 MiB more while its reader waits,
+    # which is why 64 KiB streams a 40 MB model as fast as 1-16 MiB windows do here.
+    ("grpc.http2.bdp_probe", 0),
+    ("grpc.http2.lookahead_bytes", STREAM_WINDOW_BYTES),
+    # The read buffer would otherwise grow to megabytes on every connection that
+    # once carried a model and stay allocated while the connection idles.
+    ("grpc.experimental.tcp_max_read_buffer_size", READ_BUFFER_BYTES),
 ]
 
 #: Options of the server.
@@ -32,7 +86,10 @@ SERVER_OPTIONS: list[tuple[str, int]] = _COMMON + [
     # Accept the clients' 20 s keepalive pings without answering GOAWAY.
     ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
     ("grpc.http2.min_recv_ping_interval_without_data_ms", 10_000),
-    # Several workers push at once; reuse of the port lets a restarted server bind at once.
+    # No SO_REUSEPORT: a second server started on a busy port fails to bind instead
+    # of silently sharing the port with the first. A restarted server still binds at
+    # once: gRPC always sets SO_REUSEADDR on listeners
+    # (src/core/lib/event_engine/posix_engine/posix_interface_posix.cc).
     ("grpc.so_reuseport", 0),
 ]
 
@@ -44,4 +101,10 @@ CLIENT_OPTIONS: list[tuple[str, int]] = _COMMON + [
     # Reconnect quickly after a server restart instead of backing off to 2 min.
     ("grpc.initial_reconnect_backoff_ms", 200),
     ("grpc.max_reconnect_backoff_ms", 5_000),
+    # Every client its own TCP connection. gRPC otherwise shares one connection
+    # among all channels of a process with the same target and options (the global
+    # subchannel pool, src/core/client_channel/client_channel.cc), so clients in one
+    # process (tests, benchmarks, a trainer's threads) would share flow control,
+    # keepalives and reconnects, unlike workers in their own processes.
+    ("grpc.use_local_subchannel_pool", 1),
 ]
