@@ -40,10 +40,20 @@ grpcio sdist carries):
   connection, and every worker has its own connection with one stream;
   `grpc.http2.max_frame_size` made no measurable difference (1 MiB, 16 MiB - 1).
 
-Measured with bench/bench_server.py (docs/benchmarks.md has the figures and the command).
-With BDP probing the server's peak grows with k (4.7 GB at k = 256); with the
-window fixed at 64 KiB and the read buffer at 256 KiB the pushes of 256
-workers cost the server what 2 do, at the same single-stream throughput.
+Measured with bench/bench_server.py --only sweep (docs/benchmarks.md has the
+figures and the command); 40 MB model, one round, every worker its own
+connection. With BDP probing the server peaked at 5.3 GB once 256 pushes were
+in (0.8 GB for a whole round of 2 workers). Fixed windows: after 256 pushes
+0.94 GB with 64 KiB, 1.13 GB with 1 MiB, 3.2 GB with 4 MiB; capping the read
+buffer at 256 KiB took 64 KiB to 0.78 GB, what a round of 2 costs. Only a
+larger server window bought push speed (~20 %, with 4 MiB or BDP probing, at
+6-9 MiB per waiting push); the other settings moved push and pull speed no more
+than the run-to-run noise (+-0.1 GB/s): the Python gRPC stack, not the windows,
+sets it. The client's 4 MiB window speeds pulls a little and costs the server
+nothing. What still grows with k is the server's pull side,
+which no option bounds: each pull streaming at once holds its current chunk
+twice (the serialized bytes and the copy gRPC makes of them, SendMessageOperation
+in src/python/grpcio/grpc/_cython/_cygrpc/operation.pyx.pxi).
 """
 
 from __future__ import annotations
@@ -56,9 +66,13 @@ from rlps.wire import CHUNK_LIMIT
 #: the GiB range is what Flower users end up doing).
 MAX_MESSAGE_BYTES: int = CHUNK_LIMIT + 4 * 1024 * 1024
 
-#: Per-stream receive window (HTTP/2 SETTINGS_INITIAL_WINDOW_SIZE) of both sides.
-STREAM_WINDOW_BYTES: int = 64 * 1024
-#: Upper bound of a connection's preallocated TCP read buffer.
+#: The server's per-stream receive window (HTTP/2 SETTINGS_INITIAL_WINDOW_SIZE):
+#: what a push waiting for a staging buffer can park in the server.
+SERVER_STREAM_WINDOW: int = 64 * 1024
+#: A client's per-stream receive window: one stream per worker, so it costs the
+#: worker 4 MiB at most and lets pulls stream without waiting on window updates.
+CLIENT_STREAM_WINDOW: int = 4 * 1024 * 1024
+#: Upper bound of a connection's preallocated TCP read buffer (both sides).
 READ_BUFFER_BYTES: int = 256 * 1024
 
 _COMMON: list[tuple[str, int]] = [
@@ -70,12 +84,9 @@ _COMMON: list[tuple[str, int]] = [
     ("grpc.keepalive_timeout_ms", 20_000),
     ("grpc.keepalive_permit_without_calls", 1),
     ("grpc.http2.max_pings_without_data", 0),
-    # Fixed windows instead of BDP-probed ones (see above): a push waiting for its
-    # turn parks at most 64 KiB in the server, so memory stays flat in the number of
-    # workers; a stream being read still gets up to 1 MiB more while its reader waits,
-    # which is why 64 KiB streams a 40 MB model as fast as 1-16 MiB windows do here.
+    # Fixed windows (lookahead_bytes, per side below) instead of BDP-probed ones,
+    # which would let every push that waits for its turn park 4-16 MiB in the server.
     ("grpc.http2.bdp_probe", 0),
-    ("grpc.http2.lookahead_bytes", STREAM_WINDOW_BYTES),
     # The read buffer would otherwise grow to megabytes on every connection that
     # once carried a model and stay allocated while the connection idles.
     ("grpc.experimental.tcp_max_read_buffer_size", READ_BUFFER_BYTES),
@@ -83,6 +94,10 @@ _COMMON: list[tuple[str, int]] = [
 
 #: Options of the server.
 SERVER_OPTIONS: list[tuple[str, int]] = _COMMON + [
+    # A push waiting for its turn parks at most 64 KiB here, so the server's memory
+    # does not grow with the number of workers; the push being read still gets up to
+    # 1 MiB more window while the server waits for its chunk (see above).
+    ("grpc.http2.lookahead_bytes", SERVER_STREAM_WINDOW),
     # Accept the clients' 20 s keepalive pings without answering GOAWAY.
     ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
     ("grpc.http2.min_recv_ping_interval_without_data_ms", 10_000),
@@ -95,6 +110,7 @@ SERVER_OPTIONS: list[tuple[str, int]] = _COMMON + [
 
 #: Options of client channels.
 CLIENT_OPTIONS: list[tuple[str, int]] = _COMMON + [
+    ("grpc.http2.lookahead_bytes", CLIENT_STREAM_WINDOW),
     # Retries are done by the client code (idempotent pushes); gRPC never retries
     # calls above 256 KiB anyway (field notes).
     ("grpc.enable_retries", 0),
