@@ -105,6 +105,27 @@ def test_push_then_pull_still_works_on_the_session(make_server):
     assert scrape(s)["rlps_sessions_open"] == 2
 
 
+@pytest.mark.parametrize("path", ["session", "session+shm"])
+def test_one_client_shared_by_threads_pushes_while_another_thread_waits_in_pull(make_server, path):
+    """gRPC allows one read in flight per call: a second thread must not use the session
+    while a pull waits on it at the barrier (it takes the plain calls instead)."""
+    s = make_server(workers=2, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    cs = clients(s, 2, init, **PATHS[path])
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    want = init["t0"].copy()
+    for v in range(3):
+        want -= 2.0  # the sum of two unit gradients at lr 1
+        with ThreadPoolExecutor(1) as ex:
+            waiting = ex.submit(cs[0].pull, v + 1, 10)
+            wait_until(lambda: cs[0]._session_lock.locked() or waiting.done(), what="pull on the session")
+            assert cs[0].push(v, g).round == v
+            assert cs[1].exchange(v, g).version == v + 1
+            w = waiting.result(10)
+        assert w.version == v + 1
+        np.testing.assert_array_equal(w.tensors["t0"], want)
+
+
 def test_exchange_of_a_stale_push_raises_with_the_latest_weights(make_server):
     s = make_server(workers=2, aggregator="sum", barrier_timeout=0.3, min_workers=1)
     init = model()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import random
+import threading
 import uuid
 import time
 from dataclasses import dataclass
@@ -130,6 +131,7 @@ class ParameterServerClient:
         self.use_shm = shm and os.environ.get("RLPS_SHM", "1") not in ("0", "false", "off")
         self.recycle = recycle
         self._session: Session | None = None
+        self._session_lock = threading.Lock()  # one operation at a time on the session
         self._fell_back = False
         self._layout: tuple | None = None
         self._watchdog: Watchdog | None = None
@@ -224,6 +226,23 @@ class ParameterServerClient:
                 self._watchdog = Watchdog()
             self._session = Session(self._channel, self._metadata, self._watchdog)
         return self._session
+
+    def _session_or(self, op: Callable[[Session], T], deadline: float, plain: Callable[[], T]) -> T:
+        """Run `op` on the session if this thread can have it, else `plain()` (the unary calls).
+
+        A session carries one operation at a time: gRPC allows one read in flight per
+        call, and answers come back in order. A thread that finds the session busy
+        (another thread waiting in pull() at the barrier, say) uses the plain calls, so
+        the client stays safe to share between threads.
+        """
+        if not self.use_session or not self._session_lock.acquire(blocking=False):
+            return plain()
+        try:
+            if self._open_session() is None:
+                return plain()
+            return self._in_session(op, deadline)
+        finally:
+            self._session_lock.release()
 
     def _in_session(self, op: Callable[[Session], T], deadline: float) -> T:
         """Run one operation on the session under `deadline` seconds; a transport error
@@ -353,9 +372,8 @@ class ParameterServerClient:
             want[0] = 0
 
         def once() -> Weights:
-            if self._open_session() is not None:
-                return self._in_session(lambda sess: self._session_pull(sess, want[0]), deadline)
-            return self._unary_pull(want[0], deadline)
+            return self._session_or(lambda sess: self._session_pull(sess, want[0]), deadline,
+                                    lambda: self._unary_pull(want[0], deadline))
 
         return self._call(once, rejoined_hook=after_rejoin)
 
@@ -515,9 +533,8 @@ class ParameterServerClient:
             return self._push_result(self._answer(sess, "ack"))
 
         def once() -> PushResult:
-            if self._open_session() is not None:
-                return self._in_session(in_session, self.push_timeout)
-            return self._unary_push(self._header(version, specs, views, **meta), views)
+            return self._session_or(in_session, self.push_timeout,
+                                    lambda: self._unary_push(self._header(version, specs, views, **meta), views))
 
         try:
             return self._call(once, retry_deadline=True)  # the server deduplicates: retries are safe
@@ -575,10 +592,7 @@ class ParameterServerClient:
             w.pushed = self._push_result(done.ack)
             return w
 
-        def once() -> Weights:
-            refusal.clear()
-            if self._open_session() is not None:
-                return self._in_session(in_session, deadline)
+        def plain() -> Weights:
             try:
                 pushed = self._unary_push(self._header(version, specs, views, **meta), views)
             except grpc.RpcError as e:
@@ -589,6 +603,10 @@ class ParameterServerClient:
             w = self._unary_pull(pushed.next_version, self.pull_timeout)
             w.pushed = pushed
             return w
+
+        def once() -> Weights:
+            refusal.clear()
+            return self._session_or(in_session, deadline, plain)
 
         # Not retried on DEADLINE_EXCEEDED: the deadline bounds the wait at the barrier too.
         w = self._call(once)
