@@ -27,6 +27,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from rlps.cli.flags import load_mapping
+
 #: Rule names of ``rlps.server.rules`` in the order of the paper's tables, and
 #: the names the paper gives them.
 RULE_LABELS: dict[str, str] = {
@@ -383,22 +385,7 @@ def parse_env_arg(text: str) -> EnvSpec:
 def load_grid_file(path: Path | str) -> Grid:
     """A grid from a ``.toml``, ``.yaml``/``.yml`` or ``.json`` file."""
     p = Path(path)
-    text = p.read_text()
-    suffix = p.suffix.lower()
-    if suffix == ".toml":
-        import tomllib
-
-        data = tomllib.loads(text)
-    elif suffix in (".yaml", ".yml"):
-        import yaml
-
-        data = yaml.safe_load(text)
-    elif suffix == ".json":
-        data = json.loads(text)
-    else:
-        raise ValueError(f"{p}: grid files are .toml, .yaml/.yml or .json")
-    if not isinstance(data, dict):
-        raise ValueError(f"{p}: expected a table/mapping at the top level")
+    data = load_mapping(p, "grid")
     if "name" not in data:
         data = {**data, "name": p.stem}
     return Grid.from_dict(data)

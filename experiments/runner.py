@@ -45,7 +45,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any, Iterator, Sequence
 
-from rlps.cliutil import pid_alive
+from rlps.cli.procs import stop_pids
 
 from . import grid as gridmod
 from .grid import EnvSpec, Grid, RunSpec
@@ -144,24 +144,6 @@ def marked_pids(run_dir: Path) -> list[int]:
         if needle in env.split(b"\0"):
             out.append(int(d.name))
     return out
-
-
-def stop_pids(pids: Sequence[int], grace: float = 10.0) -> None:
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        alive = []
-        for pid in pids:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.kill(pid, sig)
-                alive.append(pid)
-        if not alive:
-            return
-        deadline = time.monotonic() + grace
-        while time.monotonic() < deadline:
-            alive = [p for p in alive if pid_alive(p)]
-            if not alive:
-                return
-            time.sleep(0.1)
-        pids = alive
 
 
 def _outcome_text(o: "Outcome") -> str:

@@ -6,7 +6,7 @@ import argparse
 import asyncio
 import logging
 
-from rlps.cliutil import env_default
+from rlps.cli.flags import env_default
 from rlps.server.app import ServerConfig, serve_forever
 from rlps.server.core import Settings
 from rlps.server.model import OPTIMIZERS

@@ -28,7 +28,7 @@ import tempfile
 import time
 import tomllib
 from pathlib import Path
-from rlps.cliutil import pid_alive
+from rlps.cli.procs import pid_alive, stop_pids
 
 REPO = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("RLPS_DOCKER_CACHE", "/var/cache/rlps-docker"))
@@ -203,24 +203,7 @@ class Dockerd:
 
     @staticmethod
     def _stop_pid(pid: int, timeout: float = 30.0) -> None:
-        try:
-            os.kill(pid, signal.SIGTERM)
-        except ProcessLookupError:
-            return
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and pid_alive(pid):
-            try:  # reap it if it is our child
-                os.waitpid(pid, os.WNOHANG)
-            except ChildProcessError:
-                pass
-            time.sleep(0.2)
-        if pid_alive(pid):
-            log(f"dockerd {pid} ignored SIGTERM for {timeout} s: SIGKILL")
-            try:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-            except (ProcessLookupError, ChildProcessError):
-                pass
+        stop_pids([pid], grace=timeout)
 
     def stop(self) -> None:
         if self.pid is None:

@@ -17,7 +17,7 @@ from collections.abc import Container
 from dataclasses import fields
 from typing import Any
 
-from rlps.cliutil import env_default
+from rlps.cli.flags import env_default
 from rlps.worker.nets import NET_SIZES
 from rlps.worker.ppo import PPOConfig
 from rlps.worker.worker import Worker, WorkerConfig

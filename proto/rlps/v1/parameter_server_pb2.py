@@ -24,21 +24,25 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1erlps/v1/parameter_server.proto\x12\x07rlps.v1\"k\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x05\x64type\x18\x02 \x01(\x0e\x32\x0e.rlps.v1.DType\x12\r\n\x05shape\x18\x03 \x03(\x03\x12!\n\x04role\x18\x04 \x01(\x0e\x32\x13.rlps.v1.TensorRole\"x\n\x0bJoinRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\"\n\tshm_probe\x18\x03 \x01(\x0b\x32\x0f.rlps.v1.ShmRef\x12\x11\n\tshm_token\x18\x04 \x01(\x0c\"H\n\x06ShmRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0e\n\x06offset\x18\x02 \x01(\x04\x12\x0e\n\x06length\x18\x03 \x01(\x04\x12\x10\n\x08sequence\x18\x04 \x01(\x04\"\xe8\x01\n\x0bRunSettings\x12\x14\n\x0c\x62\x61rrier_size\x18\x01 \x01(\r\x12\x13\n\x0bmin_workers\x18\x02 \x01(\r\x12\x1f\n\x17\x62\x61rrier_timeout_seconds\x18\x03 \x01(\x01\x12\x12\n\naggregator\x18\x04 \x01(\t\x12\t\n\x01h\x18\x05 \x01(\x01\x12(\n\x0bupdate_kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12\x11\n\toptimizer\x18\x07 \x01(\t\x12\x15\n\rlearning_rate\x18\x08 \x01(\x01\x12\x0c\n\x04seed\x18\t \x01(\x04\x12\x0c\n\x04mode\x18\n \x01(\t\"\xc2\x01\n\x0cJoinResponse\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12&\n\x08settings\x18\x03 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07tensors\x18\x04 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x1d\n\x15needs_initial_weights\x18\x05 \x01(\x08\x12\x0f\n\x07version\x18\x06 \x01(\x04\x12\x0b\n\x03shm\x18\x07 \x01(\x08\"!\n\x0cLeaveRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\"\x0f\n\rLeaveResponse\"\x80\x02\n\nPushHeader\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x0e\n\x06reward\x18\x03 \x01(\x01\x12\x0c\n\x04loss\x18\x04 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x04\x12!\n\x04kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12$\n\x07tensors\x18\x07 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x11\n\tenv_steps\x18\x08 \x01(\x04\x12\x13\n\x0btotal_bytes\x18\t \x01(\x04\x12\x1c\n\x03shm\x18\n \x01(\x0b\x32\x0f.rlps.v1.ShmRef\x12\x0c\n\x04\x64\x61ta\x18\x0b \x01(\x0c\"M\n\tPushChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"F\n\x0cPushResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x14\n\x0cnext_version\x18\x02 \x01(\x04\x12\x11\n\tduplicate\x18\x03 \x01(\x08\"R\n\x0bPullRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x13\n\x0bmin_version\x18\x02 \x01(\x04\x12\x0b\n\x03shm\x18\x03 \x01(\x08\x12\x0e\n\x06inline\x18\x04 \x01(\x08\"\x84\x01\n\nPullHeader\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x04\x12\x1c\n\x03shm\x18\x04 \x01(\x0b\x32\x0f.rlps.v1.ShmRef\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\"M\n\tPullChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PullHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"\x9f\x01\n\x0eSessionRequest\x12#\n\x04push\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x12$\n\x04pull\x18\x03 \x01(\x0b\x32\x14.rlps.v1.PullRequestH\x00\x12\'\n\x08\x65xchange\x18\x04 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x42\t\n\x07payload\"=\n\x0cSessionError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x0e\n\x06reason\x18\x03 \x01(\t\"\xcb\x01\n\x0fSessionResponse\x12&\n\x07weights\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PullHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x12$\n\x03\x61\x63k\x18\x03 \x01(\x0b\x32\x15.rlps.v1.PushResponseH\x00\x12&\n\x05\x65rror\x18\x04 \x01(\x0b\x32\x15.rlps.v1.SessionErrorH\x00\x12\'\n\texchanged\x18\x05 \x01(\x0b\x32\x12.rlps.v1.ExchangedH\x00\x42\t\n\x07payload\"U\n\tExchanged\x12\"\n\x03\x61\x63k\x18\x01 \x01(\x0b\x32\x15.rlps.v1.PushResponse\x12$\n\x07weights\x18\x02 \x01(\x0b\x32\x13.rlps.v1.PullHeader\"\x0f\n\rStatusRequest\"z\n\x0cWorkerWeight\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0e\n\x06weight\x18\x03 \x01(\x01\x12\x0e\n\x06reward\x18\x04 \x01(\x01\x12\x0c\n\x04loss\x18\x05 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x06 \x01(\x04\"p\n\nWorkerInfo\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0c\n\x04name\x18\x03 \x01(\t\x12\x0e\n\x06\x61\x63tive\x18\x04 \x01(\x08\x12\x1b\n\x13last_pushed_version\x18\x05 \x01(\x04\"\xa5\x02\n\x0eStatusResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x16\n\x0e\x61\x63tive_workers\x18\x03 \x01(\r\x12&\n\x08settings\x18\x04 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07workers\x18\x05 \x03(\x0b\x32\x13.rlps.v1.WorkerInfo\x12)\n\nlast_round\x18\x06 \x03(\x0b\x32\x15.rlps.v1.WorkerWeight\x12\x17\n\x0fpushes_in_round\x18\x07 \x01(\r\x12\x13\n\x0binitialized\x18\x08 \x01(\x08\x12\x18\n\x10rounds_completed\x18\t \x01(\x04\x12\x1a\n\x12stragglers_dropped\x18\n \x01(\x04*4\n\x06Limits\x12\x16\n\x12LIMITS_UNSPECIFIED\x10\x00\x12\x12\n\x0b\x43HUNK_LIMIT\x10\x80\x80\x80\x02*S\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0b\n\x07\x46LOAT32\x10\x01\x12\x0b\n\x07\x46LOAT64\x10\x02\x12\x0b\n\x07\x46LOAT16\x10\x03\x12\x0c\n\x08\x42\x46LOAT16\x10\x04**\n\nTensorRole\x12\r\n\tPARAMETER\x10\x00\x12\r\n\tSTATISTIC\x10\x01*T\n\nUpdateKind\x12\x1b\n\x17UPDATE_KIND_UNSPECIFIED\x10\x00\x12\x0c\n\x08GRADIENT\x10\x01\x12\x0e\n\nPARAMETERS\x10\x02\x12\x0b\n\x07INITIAL\x10\x03\x32\xf6\x02\n\x0fParameterServer\x12\x33\n\x04Join\x12\x14.rlps.v1.JoinRequest\x1a\x15.rlps.v1.JoinResponse\x12\x36\n\x05Leave\x12\x15.rlps.v1.LeaveRequest\x1a\x16.rlps.v1.LeaveResponse\x12;\n\x0cPushGradient\x12\x12.rlps.v1.PushChunk\x1a\x15.rlps.v1.PushResponse(\x01\x12\x39\n\x0bPullWeights\x12\x14.rlps.v1.PullRequest\x1a\x12.rlps.v1.PullChunk0\x01\x12<\n\tGetStatus\x12\x16.rlps.v1.StatusRequest\x1a\x17.rlps.v1.StatusResponse\x12@\n\x07Session\x12\x17.rlps.v1.SessionRequest\x1a\x18.rlps.v1.SessionResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1erlps/v1/parameter_server.proto\x12\x07rlps.v1\"k\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x05\x64type\x18\x02 \x01(\x0e\x32\x0e.rlps.v1.DType\x12\r\n\x05shape\x18\x03 \x03(\x03\x12!\n\x04role\x18\x04 \x01(\x0e\x32\x13.rlps.v1.TensorRole\"x\n\x0bJoinRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\"\n\tshm_probe\x18\x03 \x01(\x0b\x32\x0f.rlps.v1.ShmRef\x12\x11\n\tshm_token\x18\x04 \x01(\x0c\"H\n\x06ShmRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0e\n\x06offset\x18\x02 \x01(\x04\x12\x0e\n\x06length\x18\x03 \x01(\x04\x12\x10\n\x08sequence\x18\x04 \x01(\x04\"\xe8\x01\n\x0bRunSettings\x12\x14\n\x0c\x62\x61rrier_size\x18\x01 \x01(\r\x12\x13\n\x0bmin_workers\x18\x02 \x01(\r\x12\x1f\n\x17\x62\x61rrier_timeout_seconds\x18\x03 \x01(\x01\x12\x12\n\naggregator\x18\x04 \x01(\t\x12\t\n\x01h\x18\x05 \x01(\x01\x12(\n\x0bupdate_kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12\x11\n\toptimizer\x18\x07 \x01(\t\x12\x15\n\rlearning_rate\x18\x08 \x01(\x01\x12\x0c\n\x04seed\x18\t \x01(\x04\x12\x0c\n\x04mode\x18\n \x01(\t\"\xc2\x01\n\x0cJoinResponse\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12&\n\x08settings\x18\x03 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07tensors\x18\x04 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x1d\n\x15needs_initial_weights\x18\x05 \x01(\x08\x12\x0f\n\x07version\x18\x06 \x01(\x04\x12\x0b\n\x03shm\x18\x07 \x01(\x08\"!\n\x0cLeaveRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\"\x0f\n\rLeaveResponse\"\xe3\x02\n\nPushHeader\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x0e\n\x06reward\x18\x03 \x01(\x01\x12\x0c\n\x04loss\x18\x04 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x04\x12!\n\x04kind\x18\x06 \x01(\x0e\x32\x13.rlps.v1.UpdateKind\x12$\n\x07tensors\x18\x07 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x11\n\tenv_steps\x18\x08 \x01(\x04\x12\x13\n\x0btotal_bytes\x18\t \x01(\x04\x12\x1c\n\x03shm\x18\n \x01(\x0b\x32\x0f.rlps.v1.ShmRef\x12\x0c\n\x04\x64\x61ta\x18\x0b \x01(\x0c\x12\x31\n\x07metrics\x18\x0c \x03(\x0b\x32 .rlps.v1.PushHeader.MetricsEntry\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"M\n\tPushChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"F\n\x0cPushResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x14\n\x0cnext_version\x18\x02 \x01(\x04\x12\x11\n\tduplicate\x18\x03 \x01(\x08\"R\n\x0bPullRequest\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x13\n\x0bmin_version\x18\x02 \x01(\x04\x12\x0b\n\x03shm\x18\x03 \x01(\x08\x12\x0e\n\x06inline\x18\x04 \x01(\x08\"\x84\x01\n\nPullHeader\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12$\n\x07tensors\x18\x02 \x03(\x0b\x32\x13.rlps.v1.TensorSpec\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x04\x12\x1c\n\x03shm\x18\x04 \x01(\x0b\x32\x0f.rlps.v1.ShmRef\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\"M\n\tPullChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PullHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"\x9f\x01\n\x0eSessionRequest\x12#\n\x04push\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x12$\n\x04pull\x18\x03 \x01(\x0b\x32\x14.rlps.v1.PullRequestH\x00\x12\'\n\x08\x65xchange\x18\x04 \x01(\x0b\x32\x13.rlps.v1.PushHeaderH\x00\x42\t\n\x07payload\"=\n\x0cSessionError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x0e\n\x06reason\x18\x03 \x01(\t\"\xcb\x01\n\x0fSessionResponse\x12&\n\x07weights\x18\x01 \x01(\x0b\x32\x13.rlps.v1.PullHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x12$\n\x03\x61\x63k\x18\x03 \x01(\x0b\x32\x15.rlps.v1.PushResponseH\x00\x12&\n\x05\x65rror\x18\x04 \x01(\x0b\x32\x15.rlps.v1.SessionErrorH\x00\x12\'\n\texchanged\x18\x05 \x01(\x0b\x32\x12.rlps.v1.ExchangedH\x00\x42\t\n\x07payload\"U\n\tExchanged\x12\"\n\x03\x61\x63k\x18\x01 \x01(\x0b\x32\x15.rlps.v1.PushResponse\x12$\n\x07weights\x18\x02 \x01(\x0b\x32\x13.rlps.v1.PullHeader\"\x0f\n\rStatusRequest\"z\n\x0cWorkerWeight\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0e\n\x06weight\x18\x03 \x01(\x01\x12\x0e\n\x06reward\x18\x04 \x01(\x01\x12\x0c\n\x04loss\x18\x05 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x06 \x01(\x04\"\xb3\x01\n\nWorkerInfo\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x14\n\x0cworker_index\x18\x02 \x01(\r\x12\x0c\n\x04name\x18\x03 \x01(\t\x12\x0e\n\x06\x61\x63tive\x18\x04 \x01(\x08\x12\x1b\n\x13last_pushed_version\x18\x05 \x01(\x04\x12\x1a\n\x12seconds_since_push\x18\x06 \x01(\x01\x12\x0e\n\x06pushes\x18\x07 \x01(\x04\x12\x15\n\rtimes_dropped\x18\x08 \x01(\x04\"\xc1\x03\n\x0eStatusResponse\x12\r\n\x05round\x18\x01 \x01(\x04\x12\x0f\n\x07version\x18\x02 \x01(\x04\x12\x16\n\x0e\x61\x63tive_workers\x18\x03 \x01(\r\x12&\n\x08settings\x18\x04 \x01(\x0b\x32\x14.rlps.v1.RunSettings\x12$\n\x07workers\x18\x05 \x03(\x0b\x32\x13.rlps.v1.WorkerInfo\x12)\n\nlast_round\x18\x06 \x03(\x0b\x32\x15.rlps.v1.WorkerWeight\x12\x17\n\x0fpushes_in_round\x18\x07 \x01(\r\x12\x13\n\x0binitialized\x18\x08 \x01(\x08\x12\x18\n\x10rounds_completed\x18\t \x01(\x04\x12\x1a\n\x12stragglers_dropped\x18\n \x01(\x04\x12\x16\n\x0euptime_seconds\x18\x0b \x01(\x01\x12I\n\x12last_round_metrics\x18\x0c \x03(\x0b\x32-.rlps.v1.StatusResponse.LastRoundMetricsEntry\x1a\x37\n\x15LastRoundMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01*4\n\x06Limits\x12\x16\n\x12LIMITS_UNSPECIFIED\x10\x00\x12\x12\n\x0b\x43HUNK_LIMIT\x10\x80\x80\x80\x02*S\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0b\n\x07\x46LOAT32\x10\x01\x12\x0b\n\x07\x46LOAT64\x10\x02\x12\x0b\n\x07\x46LOAT16\x10\x03\x12\x0c\n\x08\x42\x46LOAT16\x10\x04**\n\nTensorRole\x12\r\n\tPARAMETER\x10\x00\x12\r\n\tSTATISTIC\x10\x01*T\n\nUpdateKind\x12\x1b\n\x17UPDATE_KIND_UNSPECIFIED\x10\x00\x12\x0c\n\x08GRADIENT\x10\x01\x12\x0e\n\nPARAMETERS\x10\x02\x12\x0b\n\x07INITIAL\x10\x03\x32\xf6\x02\n\x0fParameterServer\x12\x33\n\x04Join\x12\x14.rlps.v1.JoinRequest\x1a\x15.rlps.v1.JoinResponse\x12\x36\n\x05Leave\x12\x15.rlps.v1.LeaveRequest\x1a\x16.rlps.v1.LeaveResponse\x12;\n\x0cPushGradient\x12\x12.rlps.v1.PushChunk\x1a\x15.rlps.v1.PushResponse(\x01\x12\x39\n\x0bPullWeights\x12\x14.rlps.v1.PullRequest\x1a\x12.rlps.v1.PullChunk0\x01\x12<\n\tGetStatus\x12\x16.rlps.v1.StatusRequest\x1a\x17.rlps.v1.StatusResponse\x12@\n\x07Session\x12\x17.rlps.v1.SessionRequest\x1a\x18.rlps.v1.SessionResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'rlps.v1.parameter_server_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_LIMITS']._serialized_start=2609
-  _globals['_LIMITS']._serialized_end=2661
-  _globals['_DTYPE']._serialized_start=2663
-  _globals['_DTYPE']._serialized_end=2746
-  _globals['_TENSORROLE']._serialized_start=2748
-  _globals['_TENSORROLE']._serialized_end=2790
-  _globals['_UPDATEKIND']._serialized_start=2792
-  _globals['_UPDATEKIND']._serialized_end=2876
+  _globals['_PUSHHEADER_METRICSENTRY']._loaded_options = None
+  _globals['_PUSHHEADER_METRICSENTRY']._serialized_options = b'8\001'
+  _globals['_STATUSRESPONSE_LASTROUNDMETRICSENTRY']._loaded_options = None
+  _globals['_STATUSRESPONSE_LASTROUNDMETRICSENTRY']._serialized_options = b'8\001'
+  _globals['_LIMITS']._serialized_start=2932
+  _globals['_LIMITS']._serialized_end=2984
+  _globals['_DTYPE']._serialized_start=2986
+  _globals['_DTYPE']._serialized_end=3069
+  _globals['_TENSORROLE']._serialized_start=3071
+  _globals['_TENSORROLE']._serialized_end=3113
+  _globals['_UPDATEKIND']._serialized_start=3115
+  _globals['_UPDATEKIND']._serialized_end=3199
   _globals['_TENSORSPEC']._serialized_start=43
   _globals['_TENSORSPEC']._serialized_end=150
   _globals['_JOINREQUEST']._serialized_start=152
@@ -54,33 +58,37 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_LEAVERESPONSE']._serialized_start=815
   _globals['_LEAVERESPONSE']._serialized_end=830
   _globals['_PUSHHEADER']._serialized_start=833
-  _globals['_PUSHHEADER']._serialized_end=1089
-  _globals['_PUSHCHUNK']._serialized_start=1091
-  _globals['_PUSHCHUNK']._serialized_end=1168
-  _globals['_PUSHRESPONSE']._serialized_start=1170
-  _globals['_PUSHRESPONSE']._serialized_end=1240
-  _globals['_PULLREQUEST']._serialized_start=1242
-  _globals['_PULLREQUEST']._serialized_end=1324
-  _globals['_PULLHEADER']._serialized_start=1327
-  _globals['_PULLHEADER']._serialized_end=1459
-  _globals['_PULLCHUNK']._serialized_start=1461
-  _globals['_PULLCHUNK']._serialized_end=1538
-  _globals['_SESSIONREQUEST']._serialized_start=1541
-  _globals['_SESSIONREQUEST']._serialized_end=1700
-  _globals['_SESSIONERROR']._serialized_start=1702
-  _globals['_SESSIONERROR']._serialized_end=1763
-  _globals['_SESSIONRESPONSE']._serialized_start=1766
-  _globals['_SESSIONRESPONSE']._serialized_end=1969
-  _globals['_EXCHANGED']._serialized_start=1971
-  _globals['_EXCHANGED']._serialized_end=2056
-  _globals['_STATUSREQUEST']._serialized_start=2058
-  _globals['_STATUSREQUEST']._serialized_end=2073
-  _globals['_WORKERWEIGHT']._serialized_start=2075
-  _globals['_WORKERWEIGHT']._serialized_end=2197
-  _globals['_WORKERINFO']._serialized_start=2199
-  _globals['_WORKERINFO']._serialized_end=2311
-  _globals['_STATUSRESPONSE']._serialized_start=2314
-  _globals['_STATUSRESPONSE']._serialized_end=2607
-  _globals['_PARAMETERSERVER']._serialized_start=2879
-  _globals['_PARAMETERSERVER']._serialized_end=3253
+  _globals['_PUSHHEADER']._serialized_end=1188
+  _globals['_PUSHHEADER_METRICSENTRY']._serialized_start=1142
+  _globals['_PUSHHEADER_METRICSENTRY']._serialized_end=1188
+  _globals['_PUSHCHUNK']._serialized_start=1190
+  _globals['_PUSHCHUNK']._serialized_end=1267
+  _globals['_PUSHRESPONSE']._serialized_start=1269
+  _globals['_PUSHRESPONSE']._serialized_end=1339
+  _globals['_PULLREQUEST']._serialized_start=1341
+  _globals['_PULLREQUEST']._serialized_end=1423
+  _globals['_PULLHEADER']._serialized_start=1426
+  _globals['_PULLHEADER']._serialized_end=1558
+  _globals['_PULLCHUNK']._serialized_start=1560
+  _globals['_PULLCHUNK']._serialized_end=1637
+  _globals['_SESSIONREQUEST']._serialized_start=1640
+  _globals['_SESSIONREQUEST']._serialized_end=1799
+  _globals['_SESSIONERROR']._serialized_start=1801
+  _globals['_SESSIONERROR']._serialized_end=1862
+  _globals['_SESSIONRESPONSE']._serialized_start=1865
+  _globals['_SESSIONRESPONSE']._serialized_end=2068
+  _globals['_EXCHANGED']._serialized_start=2070
+  _globals['_EXCHANGED']._serialized_end=2155
+  _globals['_STATUSREQUEST']._serialized_start=2157
+  _globals['_STATUSREQUEST']._serialized_end=2172
+  _globals['_WORKERWEIGHT']._serialized_start=2174
+  _globals['_WORKERWEIGHT']._serialized_end=2296
+  _globals['_WORKERINFO']._serialized_start=2299
+  _globals['_WORKERINFO']._serialized_end=2478
+  _globals['_STATUSRESPONSE']._serialized_start=2481
+  _globals['_STATUSRESPONSE']._serialized_end=2930
+  _globals['_STATUSRESPONSE_LASTROUNDMETRICSENTRY']._serialized_start=2875
+  _globals['_STATUSRESPONSE_LASTROUNDMETRICSENTRY']._serialized_end=2930
+  _globals['_PARAMETERSERVER']._serialized_start=3202
+  _globals['_PARAMETERSERVER']._serialized_end=3576
 # @@protoc_insertion_point(module_scope)

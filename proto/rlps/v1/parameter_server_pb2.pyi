@@ -134,7 +134,14 @@ class LeaveResponse(_message.Message):
     def __init__(self) -> None: ...
 
 class PushHeader(_message.Message):
-    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps", "total_bytes", "shm", "data")
+    __slots__ = ("worker_id", "version", "reward", "loss", "num_samples", "kind", "tensors", "env_steps", "total_bytes", "shm", "data", "metrics")
+    class MetricsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
@@ -146,6 +153,7 @@ class PushHeader(_message.Message):
     TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
     SHM_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
+    METRICS_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     version: int
     reward: float
@@ -157,7 +165,8 @@ class PushHeader(_message.Message):
     total_bytes: int
     shm: ShmRef
     data: bytes
-    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
+    metrics: _containers.ScalarMap[str, float]
+    def __init__(self, worker_id: _Optional[str] = ..., version: _Optional[int] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ..., kind: _Optional[_Union[UpdateKind, str]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., env_steps: _Optional[int] = ..., total_bytes: _Optional[int] = ..., shm: _Optional[_Union[ShmRef, _Mapping]] = ..., data: _Optional[bytes] = ..., metrics: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class PushChunk(_message.Message):
     __slots__ = ("header", "data")
@@ -276,21 +285,34 @@ class WorkerWeight(_message.Message):
     def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., weight: _Optional[float] = ..., reward: _Optional[float] = ..., loss: _Optional[float] = ..., num_samples: _Optional[int] = ...) -> None: ...
 
 class WorkerInfo(_message.Message):
-    __slots__ = ("worker_id", "worker_index", "name", "active", "last_pushed_version")
+    __slots__ = ("worker_id", "worker_index", "name", "active", "last_pushed_version", "seconds_since_push", "pushes", "times_dropped")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     WORKER_INDEX_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     ACTIVE_FIELD_NUMBER: _ClassVar[int]
     LAST_PUSHED_VERSION_FIELD_NUMBER: _ClassVar[int]
+    SECONDS_SINCE_PUSH_FIELD_NUMBER: _ClassVar[int]
+    PUSHES_FIELD_NUMBER: _ClassVar[int]
+    TIMES_DROPPED_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     worker_index: int
     name: str
     active: bool
     last_pushed_version: int
-    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., name: _Optional[str] = ..., active: _Optional[bool] = ..., last_pushed_version: _Optional[int] = ...) -> None: ...
+    seconds_since_push: float
+    pushes: int
+    times_dropped: int
+    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., name: _Optional[str] = ..., active: _Optional[bool] = ..., last_pushed_version: _Optional[int] = ..., seconds_since_push: _Optional[float] = ..., pushes: _Optional[int] = ..., times_dropped: _Optional[int] = ...) -> None: ...
 
 class StatusResponse(_message.Message):
-    __slots__ = ("round", "version", "active_workers", "settings", "workers", "last_round", "pushes_in_round", "initialized", "rounds_completed", "stragglers_dropped")
+    __slots__ = ("round", "version", "active_workers", "settings", "workers", "last_round", "pushes_in_round", "initialized", "rounds_completed", "stragglers_dropped", "uptime_seconds", "last_round_metrics")
+    class LastRoundMetricsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     ROUND_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     ACTIVE_WORKERS_FIELD_NUMBER: _ClassVar[int]
@@ -301,6 +323,8 @@ class StatusResponse(_message.Message):
     INITIALIZED_FIELD_NUMBER: _ClassVar[int]
     ROUNDS_COMPLETED_FIELD_NUMBER: _ClassVar[int]
     STRAGGLERS_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    UPTIME_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    LAST_ROUND_METRICS_FIELD_NUMBER: _ClassVar[int]
     round: int
     version: int
     active_workers: int
@@ -311,4 +335,6 @@ class StatusResponse(_message.Message):
     initialized: bool
     rounds_completed: int
     stragglers_dropped: int
-    def __init__(self, round: _Optional[int] = ..., version: _Optional[int] = ..., active_workers: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., workers: _Optional[_Iterable[_Union[WorkerInfo, _Mapping]]] = ..., last_round: _Optional[_Iterable[_Union[WorkerWeight, _Mapping]]] = ..., pushes_in_round: _Optional[int] = ..., initialized: _Optional[bool] = ..., rounds_completed: _Optional[int] = ..., stragglers_dropped: _Optional[int] = ...) -> None: ...
+    uptime_seconds: float
+    last_round_metrics: _containers.ScalarMap[str, float]
+    def __init__(self, round: _Optional[int] = ..., version: _Optional[int] = ..., active_workers: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., workers: _Optional[_Iterable[_Union[WorkerInfo, _Mapping]]] = ..., last_round: _Optional[_Iterable[_Union[WorkerWeight, _Mapping]]] = ..., pushes_in_round: _Optional[int] = ..., initialized: _Optional[bool] = ..., rounds_completed: _Optional[int] = ..., stragglers_dropped: _Optional[int] = ..., uptime_seconds: _Optional[float] = ..., last_round_metrics: _Optional[_Mapping[str, float]] = ...) -> None: ...

@@ -14,11 +14,11 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "server": ("rlps.server.cli", "run the parameter server"),
     "worker": ("rlps.worker.cli", "run one PPO worker against a server"),
-    "train": ("rlps.worker.train", "start a server and N workers on this machine and train"),
+    "train": ("rlps.cli.train", "start a server and N workers on this machine and train"),
     "experiment": ("rlps.experiments.runner", "run a grid of training runs (environments x rules x seeds)"),
     "report": ("rlps.experiments.report", "tables and figures from an experiment's logs"),
-    "health": ("rlps.health", "check a server's grpc.health.v1 status (exit 0 when SERVING)"),
-    "status": ("rlps.health", "print a server's GetStatus as JSON"),
+    "health": ("rlps.cli.health", "check a server's grpc.health.v1 status (exit 0 when SERVING)"),
+    "status": ("rlps.cli.health", "print a server's GetStatus as JSON"),
 }
 
 

@@ -34,7 +34,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rlps.cliutil import env_default
+from rlps.cli.flags import env_default, load_mapping
+from rlps.cli.procs import stop_processes
 from rlps.server import checkpoint
 from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.cli import add_barrier_arguments, settings_from
@@ -93,19 +94,10 @@ def _target(value: str) -> float | str:
 
 
 def _load_config(path: str) -> dict[str, Any]:
-    text = Path(path).read_text()
-    if path.endswith(".toml"):
-        import tomllib
-
-        data = tomllib.loads(text)
-    elif path.endswith((".yaml", ".yml")):
-        import yaml
-
-        data = yaml.safe_load(text) or {}
-    else:
-        data = json.loads(text)
-    if not isinstance(data, dict):
-        raise SystemExit(f"{path}: expected a mapping of flag names to values")
+    try:
+        data = load_mapping(path, "config")
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     return {k.replace("-", "_"): v for k, v in data.items()}
 
 
@@ -277,16 +269,7 @@ class Run:
                 progress_cm.__exit__(None, None, None)
 
     def _stop_workers(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 15
-        for p in self.procs:
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(self.procs, grace=15)
 
     def _write_results(self, server: ServerHandle) -> int:
         ckpt = checkpoint.latest(self.dir / "checkpoints")

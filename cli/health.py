@@ -14,7 +14,7 @@ import grpc
 from google.protobuf.json_format import MessageToDict
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from rlps.cliutil import env_default
+from rlps.cli.flags import env_default
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
