@@ -10,6 +10,11 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 
+class UsageError(Exception):
+    """A bad flag value, file or environment id: `rlps` prints the message on one line
+    and exits with status 2 (tracebacks only with --debug)."""
+
+
 def env_default(dest: str, default: T) -> T | str:
     """The default of a flag: RLPS_<DEST> from the environment when set, else `default`.
 

@@ -43,6 +43,7 @@ class ServerConfig:
     checkpoint_interval: int = 10
     resume: bool = False
     round_log: str | None = None
+    tensorboard: str | None = None  # folder for TensorBoard event files (scalars per round)
     tls_cert: str | None = None
     tls_key: str | None = None
     tls_client_ca: str | None = None
