@@ -24,7 +24,8 @@ from prometheus_client import start_http_server
 from rlps.channel import SERVER_OPTIONS
 from rlps.server import checkpoint
 from rlps.server.core import ParameterServerCore, RoundRecord, Settings
-from rlps.server.metrics import ServerMetrics
+from rlps.server.interceptor import ServerInterceptor
+from rlps.server.metrics import CallMetrics, ServerMetrics
 from rlps.server.model import warm_up
 from rlps.server.servicer import ParameterServerServicer, add_to_server
 from rlps.v1 import parameter_server_pb2 as pb
@@ -92,6 +93,12 @@ class ParameterServer:
         self.round_log = RoundLog(cfg.round_log) if cfg.round_log else None
         if self.round_log:
             self.core.listeners.append(self.round_log)
+        self.tensorboard = None
+        if cfg.tensorboard:  # imported only when asked for: TensorBoard takes a second to load
+            from rlps.server.tensorboard import TensorBoardLog
+
+            self.tensorboard = TensorBoardLog(cfg.tensorboard)
+            self.core.listeners.append(self.tensorboard)
         self.server: grpc.aio.Server | None = None
         self.port = cfg.port
         self.metrics_port = None
@@ -101,8 +108,9 @@ class ParameterServer:
         # torch imports its compiler stack when the first optimizer is built (seconds): do it
         # now, not inside the first INITIAL push on the event loop with workers waiting.
         await asyncio.to_thread(warm_up, self.cfg.settings.optimizer)
-        server = grpc.aio.server(options=SERVER_OPTIONS)
-        add_to_server(ParameterServerServicer(self.core, token=self.cfg.token), server)
+        calls = CallMetrics(self.metrics)
+        server = grpc.aio.server(options=SERVER_OPTIONS, interceptors=[ServerInterceptor(calls, self.cfg.token)])
+        add_to_server(ParameterServerServicer(self.core, calls), server)
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         reflection.enable_server_reflection(
@@ -134,6 +142,8 @@ class ParameterServer:
         self.core.close()
         if self.round_log:
             self.round_log.close()
+        if self.tensorboard:
+            self.tensorboard.close()
         if self._metrics_http is not None:
             self._metrics_http.shutdown()
         self.server = None

@@ -33,8 +33,7 @@ FORMAT = "rlps-checkpoint-1"
 def encode(core) -> bytes:
     """Serialise the core's model, optimizer and settings (call between rounds)."""
     model = core.model
-    # Inside the closing step the round's counters are not released yet.
-    rounds, env_steps = core.counters_after_step if core._closing else (core.rounds_completed, core.env_steps)
+    rounds, env_steps = core.checkpoint_counters
     tensors: dict[str, torch.Tensor] = {f"param/{n}": t.detach().clone() for n, t in model.tensors.items()}
     state = model.optimizer.state_dict()
     for i, entry in state["state"].items():
@@ -97,7 +96,7 @@ def restore(core, path: str | os.PathLike) -> None:
         raise ValueError(f"{path}: not an rlps checkpoint (format {meta.get('format')!r})")
     tensors = st_load(blob)
     specs = [Spec(n, int(d), tuple(shape), int(r)) for n, d, shape, r in json.loads(meta["layout"])]
-    core._set_layout(specs)
+    core.set_layout(specs)
     arrays = {}
     for s in specs:
         t = tensors[f"param/{s.name}"]

@@ -31,7 +31,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, Sequence
 
 import numpy as np
@@ -40,6 +40,8 @@ from rlps import shm
 from rlps.server import errors
 from rlps.server.metrics import ServerMetrics
 from rlps.server.model import Model, as_numeric as _numeric
+from rlps.server.records import (Ack, Joined, RoundRecord, Status, WorkerStatus, WorkerWeight, check_metrics,
+                                 mean_metrics)
 from rlps.server.released import Released
 from rlps.server.rules import Update, make_rule
 from rlps.server.sums import RoundSums, all_finite, plan
@@ -98,6 +100,9 @@ class Member:
     name: str
     active: bool = True
     last_version: int | None = None  # last version whose push was accepted
+    last_push_at: float | None = None  # monotonic time of that push
+    pushes: int = 0
+    times_dropped: int = 0
     #: Same-host shared memory was negotiated at Join; the segments it pushes from.
     shm: bool = False
     segments: shm.Attached = field(default_factory=lambda: shm.Attached(limit=2))
@@ -112,6 +117,8 @@ class Arrival:
     score: float
     env_steps: int
     done: asyncio.Future
+    #: The push's diagnostics (PushHeader.metrics), for the round log and TensorBoard.
+    metrics: dict[str, float] = field(default_factory=dict)
     folded: bool = False
     lag: float = 0.0
     #: Set when this push may fold (every lower active worker is in).
@@ -122,25 +129,19 @@ class Arrival:
 
 
 @dataclass
-class RoundRecord:
-    """One closed round, as the round log writes it (docs/round-log.md)."""
+class Round:
+    """The open round: replaced whole when it closes, so nothing is reset by hand."""
 
-    round: int
-    version: int
-    time: float
-    wall: float
-    env_steps: int
-    round_env_steps: int
-    reward_mean: float
-    loss_mean: float
-    aggregator: str
-    workers: list[dict] = field(default_factory=list)
-    dropped: list[str] = field(default_factory=list)
+    opened: float
+    arrivals: dict[str, Arrival] = field(default_factory=dict)
+    timer: asyncio.TimerHandle | None = None
     timed_out: bool = False
-    duration: float = 0.0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+    #: Frozen: the close is scheduled and no new push is taken.
+    closing: bool = False
+    #: The version this round closes from: the latest released one until its step is done.
+    closes_from: int = 0
+    dropped: list[str] = field(default_factory=list)
+    first_push: float | None = None
 
 
 class ParameterServerCore:
@@ -156,7 +157,6 @@ class ParameterServerCore:
         self.metrics = metrics or ServerMetrics()
         self.members: dict[str, Member] = {}
         self._names: dict[str, Member] = {}
-        self.arrivals: dict[str, Arrival] = {}
         self.sums: RoundSums | None = None
         self._staging_free: list[bytearray] = []
         self._staging_used = 0
@@ -167,32 +167,19 @@ class ParameterServerCore:
         self._last_layout: tuple[list, list[Spec]] | None = None
         self._plans: dict[tuple, list] = {}
         self._release_event = asyncio.Event()
-        self._timer: asyncio.TimerHandle | None = None
-        self._timed_out = False
-        self._closing = False
-        self._dropped: list[str] = []
-        self._first_push: float | None = None
-        self._opened = time.monotonic()
         self._start = time.monotonic()
+        self.round = Round(opened=self._start)
         self.rounds_completed = 0
         self.stragglers_dropped = 0
         self.env_steps = 0
         self.counters_after_step = (0, 0)
-        self._released = 0
-        self.last_round: list[pb.WorkerWeight] = []
+        self.last_round: list[WorkerWeight] = []
+        self.last_round_metrics: dict[str, float] = {}
         self.listeners: list[Callable[[RoundRecord], None]] = []
         #: Called in the closing thread after each step; may return a callable
         #: to run afterwards off the event loop (used for checkpoints).
         self.after_step: Callable[["ParameterServerCore"], Callable[[], None] | None] | None = None
         self._background: set[asyncio.Future] = set()
-
-    # ----------------------------------------------------------------- settings
-    def run_settings(self) -> pb.RunSettings:
-        s = self.settings
-        return pb.RunSettings(
-            barrier_size=s.barrier_size, min_workers=s.min_workers, barrier_timeout_seconds=s.barrier_timeout,
-            aggregator=s.aggregator, h=self.h, update_kind=_KINDS[self.kind], optimizer=s.optimizer,
-            learning_rate=s.lr, seed=s.seed, mode=s.mode)
 
     @property
     def version(self) -> int:
@@ -200,11 +187,11 @@ class ParameterServerCore:
 
     # --------------------------------------------------------------- membership
     def join(self, name: str, tensors: Sequence[pb.TensorSpec], shm_probe: pb.ShmRef | None = None,
-             shm_token: bytes = b"") -> pb.JoinResponse:
+             shm_token: bytes = b"") -> Joined:
         specs = self._parse_specs(tensors) if tensors else []
         if specs:
             if self.model.specs is None:
-                self._set_layout(specs)
+                self.set_layout(specs)
             elif sorted(specs, key=lambda s: s.name) != sorted(self.model.specs, key=lambda s: s.name):
                 raise errors.LayoutMismatch(
                     f"tensor layout differs from the run's: {_diff(specs, self.model.specs)}")
@@ -224,10 +211,8 @@ class ParameterServerCore:
         self._update_active_gauge()
         self._wake_turns()
         log.info("join %s (index %d%s)", member.worker_id, member.index, ", shared memory" if member.shm else "")
-        return pb.JoinResponse(
-            worker_id=member.worker_id, worker_index=member.index, settings=self.run_settings(),
-            tensors=[s.to_proto() for s in self.model.specs or ()],
-            needs_initial_weights=not self.model.initialized, version=self.released, shm=member.shm)
+        return Joined(worker_id=member.worker_id, worker_index=member.index, tensors=list(self.model.specs or ()),
+                      needs_initial_weights=not self.model.initialized, version=self.released, shm=member.shm)
 
     def leave(self, worker_id: str) -> None:
         member = self._member(worker_id)
@@ -247,7 +232,7 @@ class ParameterServerCore:
         """
         if worker_id:
             self._member(worker_id)
-        while not (self.model.initialized and self.model.version >= min_version and not self._closing):
+        while not (self.model.initialized and self.model.version >= min_version and not self.round.closing):
             await self._release_event.wait()
         released = self.model.released
         self.metrics.pull_bytes.inc(len(released.view))
@@ -263,12 +248,15 @@ class ParameterServerCore:
         event.set()
 
     # -------------------------------------------------------------------- pushes
-    async def push(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> pb.PushResponse:
+    async def push(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> Ack:
         """Accept one update; refusals raise errors.Refused and change nothing."""
         member = self._member(header.worker_id)
         for what in ("reward", "loss"):
             if not np.isfinite(getattr(header, what)):
                 raise errors.InvalidUpdate(f"{what} is not finite: {getattr(header, what)}", "non_finite")
+        metrics = check_metrics(header.metrics) if header.metrics else {}
+        if isinstance(metrics, str):
+            raise errors.InvalidUpdate(metrics, "invalid_metrics")
         if header.data:
             data = _inline(header.data, data)
         if header.kind == pb.INITIAL:
@@ -282,11 +270,11 @@ class ParameterServerCore:
         specs = self._check_push_specs(header.tensors)
         version = header.version
         # A retry while an earlier attempt still streams: that attempt's outcome decides.
-        while (previous := self.arrivals.get(member.worker_id)) is not None and not previous.folded:
+        while (previous := self.round.arrivals.get(member.worker_id)) is not None and not previous.folded:
             await asyncio.shield(previous.done)
         if member.last_version == version:
             return self._ack(version, duplicate=True)
-        if version != self.model.version or self._closing:
+        if version != self.model.version or self.round.closing:
             if not member.active:
                 # A dropped straggler that pushes late is alive: wait for it again.
                 member.active = True
@@ -297,18 +285,18 @@ class ParameterServerCore:
                     "future_version")
             raise errors.StaleVersion(
                 f"stale push: version {version} is closed, the open round is "
-                f"{self.model.version + (1 if self._closing else 0)}; pull the latest weights")
+                f"{self.model.version + (1 if self.round.closing else 0)}; pull the latest weights")
         segment = self._push_segment(member, header, specs) if header.HasField("shm") else None
         update = Update(header.reward, header.loss, header.num_samples)
         arrival = Arrival(member, update, self.rule.score(update), header.env_steps,
-                          asyncio.get_running_loop().create_future())
-        self.arrivals[member.worker_id] = arrival
+                          asyncio.get_running_loop().create_future(), metrics=metrics)
+        self.round.arrivals[member.worker_id] = arrival
         member.active = True
         now = time.monotonic()
-        if self._first_push is None:
-            self._first_push = now
-            self._timer = asyncio.get_running_loop().call_later(
-                self.settings.barrier_timeout, self._on_timeout, version)
+        if self.round.first_push is None:
+            self.round.first_push = now
+            self.round.timer = asyncio.get_running_loop().call_later(
+                self.settings.barrier_timeout, self._on_timeout, self.round)
         self._drop_stragglers_if_due()
         self._wake_turns()
         buffer = None
@@ -323,8 +311,8 @@ class ParameterServerCore:
                 await self._wait(arrival.turn)
                 await self._offload(self._fold, specs, payload, arrival.score)
         except BaseException:
-            if self.arrivals.get(member.worker_id) is arrival:
-                del self.arrivals[member.worker_id]
+            if self.round.arrivals.get(member.worker_id) is arrival:
+                del self.round.arrivals[member.worker_id]
             arrival.done.set_result(False)
             self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
             self._unstage(arrival, buffer)
@@ -332,8 +320,10 @@ class ParameterServerCore:
             self._close_soon()
             raise
         arrival.folded = True
-        arrival.lag = time.monotonic() - self._first_push
+        member.last_push_at = time.monotonic()
+        arrival.lag = member.last_push_at - self.round.first_push
         member.last_version = version
+        member.pushes += 1
         arrival.done.set_result(True)
         self._unstage(arrival, buffer)
         self._observe_push(arrival)
@@ -341,7 +331,7 @@ class ParameterServerCore:
         self._close_soon()
         return self._ack(version)
 
-    async def _push_initial(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> pb.PushResponse:
+    async def _push_initial(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> Ack:
         if header.version != 0:
             raise errors.InvalidUpdate("an INITIAL push must carry version 0", "invalid")
         if self.model.initialized:
@@ -362,16 +352,16 @@ class ParameterServerCore:
                 buffer = bytearray(sum(s.nbytes for s in specs))
                 payload = await self._receive(specs, data, header.total_bytes, buffer)
             if self.model.specs is None:
-                self._set_layout(specs)
+                self.set_layout(specs)
             self.model.initialize(split(specs, payload))
-        self._opened = time.monotonic()
+        self.round.opened = time.monotonic()
         self.metrics.model_version.set(self.model.version)
         self._announce_release()
         log.info("initial weights from %s: %d tensors, %d bytes", header.worker_id, len(specs), self.model.nbytes)
         return self._ack(0)
 
-    def _ack(self, version: int, duplicate: bool = False) -> pb.PushResponse:
-        return pb.PushResponse(round=version, next_version=version + 1, duplicate=duplicate)
+    def _ack(self, version: int, duplicate: bool = False) -> Ack:
+        return Ack(round=version, next_version=version + 1, duplicate=duplicate)
 
     # ------------------------------------------------------------- data path
     async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes], declared: int,
@@ -511,8 +501,8 @@ class ParameterServerCore:
         for m in self.members.values():
             if not m.active or (best is not None and m.index >= best):
                 continue
-            a = self.arrivals.get(m.worker_id)
-            if (a is not None and a.folded) or (a is None and self._timed_out):
+            a = self.round.arrivals.get(m.worker_id)
+            if (a is not None and a.folded) or (a is None and self.round.timed_out):
                 continue
             best = m.index
         return best
@@ -525,7 +515,7 @@ class ParameterServerCore:
     def _wake_turns(self) -> None:
         """After any change of the round: let the push(es) whose turn it is fold."""
         b = self._blocking_index()
-        for a in self.arrivals.values():
+        for a in self.round.arrivals.values():
             if not a.folded and not a.turn.is_set() and (b is None or a.member.index <= b):
                 a.turn.set()
         if self._staging_waiters:
@@ -538,29 +528,30 @@ class ParameterServerCore:
         return self.settings.barrier_size if len(self.members) < self.settings.barrier_size else 1
 
     def _ready_to_close(self) -> bool:
-        if self._closing or not self.arrivals or any(not a.folded for a in self.arrivals.values()):
+        if self.round.closing or not self.round.arrivals or any(not a.folded for a in self.round.arrivals.values()):
             return False
         active = {m.worker_id for m in self.members.values() if m.active}
-        if active <= self.arrivals.keys() and len(self.arrivals) >= self._need():
+        if active <= self.round.arrivals.keys() and len(self.round.arrivals) >= self._need():
             return True
-        return self._timed_out and len(self.arrivals) >= self.settings.min_workers
+        return self.round.timed_out and len(self.round.arrivals) >= self.settings.min_workers
 
-    def _on_timeout(self, version: int) -> None:
-        if version != self.model.version or self._closing:
+    def _on_timeout(self, rnd: Round) -> None:
+        if rnd is not self.round or rnd.closing:
             return
-        self._timed_out = True
+        self.round.timed_out = True
         self._drop_stragglers_if_due()
         self._wake_turns()
         self._close_soon()
 
     def _drop_stragglers_if_due(self) -> None:
         """After the timeout, with a quorum in, stop waiting for workers that sent nothing."""
-        if not self._timed_out or len(self.arrivals) < self.settings.min_workers:
+        if not self.round.timed_out or len(self.round.arrivals) < self.settings.min_workers:
             return
         for m in self.members.values():
-            if m.active and m.worker_id not in self.arrivals:
+            if m.active and m.worker_id not in self.round.arrivals:
                 m.active = False
-                self._dropped.append(m.worker_id)
+                self.round.dropped.append(m.worker_id)
+                m.times_dropped += 1
                 self.stragglers_dropped += 1
                 self.metrics.stragglers_dropped.inc()
                 log.warning("round %d: dropped straggler %s", self.model.version, m.worker_id)
@@ -569,19 +560,18 @@ class ParameterServerCore:
     def _close_soon(self) -> None:
         """Schedule the close of a ready round; from now on the round takes no new pushes."""
         if self._ready_to_close():
-            self._closing = True
-            self._released = self.model.version
+            self.round.closing, self.round.closes_from = True, self.model.version
             task = asyncio.ensure_future(self._close())
             self._background.add(task)
             task.add_done_callback(self._background.discard)
 
     async def _close(self) -> None:
         """Merge, step, release, and wake every waiter (scheduled by the last arrival)."""
-        if self._timer is not None:
-            self._timer.cancel()
-        if self._timed_out:  # quorum is in: whoever sent nothing is a straggler
+        if self.round.timer is not None:
+            self.round.timer.cancel()
+        if self.round.timed_out:  # quorum is in: whoever sent nothing is a straggler
             self._drop_stragglers_if_due()
-        arrivals = sorted(self.arrivals.values(), key=lambda a: a.member.index)
+        arrivals = sorted(self.round.arrivals.values(), key=lambda a: a.member.index)
         scores = [a.score for a in arrivals]
         alpha, beta = self.rule.coefficients(scores, self.h)
         weights = alpha * np.asarray(scores, np.float64) + beta
@@ -602,26 +592,23 @@ class ParameterServerCore:
         now = time.monotonic()
         self.metrics.optimizer_step.observe(now - t0)
         record = self._record(arrivals, weights, now, round_steps)
-        self.metrics.barrier_wait.observe(now - (self._first_push or now))
-        self.metrics.round_duration.observe(now - self._opened)
+        self.metrics.barrier_wait.observe(now - (self.round.first_push or now))
+        self.metrics.round_duration.observe(now - self.round.opened)
         self.metrics.rounds.inc()
-        if self._timed_out:
+        if self.round.timed_out:
             self.metrics.barrier_timeouts.inc()
         self.metrics.model_version.set(self.model.version)
         self.metrics.round_reward.set(record.reward_mean)
         for w in weights:
             self.metrics.aggregation_weight.observe(float(w))
         # Open the next round.
-        self.arrivals = {}
+        self.round = Round(opened=now)
         self.sums.reset()
-        self._timer, self._timed_out, self._dropped, self._first_push = None, False, [], None
-        self._opened = now
         self.rounds_completed, self.env_steps = self.counters_after_step
-        self._closing = False
         self._update_active_gauge()
         self._announce_release()
         if post is not None:
-            task = asyncio.ensure_future(asyncio.to_thread(post))
+            task = asyncio.ensure_future(asyncio.to_thread(_after_release, post, self.model.version))
             self._background.add(task)
             task.add_done_callback(self._background.discard)
         for listener in self.listeners:
@@ -634,13 +621,21 @@ class ParameterServerCore:
         self.sums.merged_into(alpha, beta, self.model.update_buffers)
         self.model.step(self.sums.statistics(), self.kind)
         self.model.release()
-        return self.after_step(self) if self.after_step else None
+        if self.after_step is None:
+            return None
+        try:
+            return self.after_step(self)
+        except Exception:  # the step is done: say so, and go on without this checkpoint
+            log.exception("version %d: the update was applied and released, but its checkpoint could not "
+                          "be prepared; the latest checkpoint on disk is older", self.model.version)
+            return None
 
     def _record(self, arrivals: list[Arrival], weights: np.ndarray, now: float, round_steps: int) -> RoundRecord:
         self.last_round = [
-            pb.WorkerWeight(worker_id=a.member.worker_id, worker_index=a.member.index, weight=float(w),
-                            reward=a.update.reward, loss=a.update.loss, num_samples=a.update.num_samples)
+            WorkerWeight(worker_id=a.member.worker_id, worker_index=a.member.index, weight=float(w),
+                         reward=a.update.reward, loss=a.update.loss, num_samples=a.update.num_samples)
             for a, w in zip(arrivals, weights)]
+        self.last_round_metrics = mean_metrics([a.metrics for a in arrivals])
         return RoundRecord(
             round=self.model.version - 1, version=self.model.version, time=now - self._start, wall=time.time(),
             env_steps=self.counters_after_step[1], round_env_steps=round_steps,
@@ -648,9 +643,11 @@ class ParameterServerCore:
             loss_mean=float(np.mean([a.update.loss for a in arrivals])), aggregator=self.rule.name,
             workers=[{"id": a.member.worker_id, "index": a.member.index, "reward": a.update.reward,
                       "loss": a.update.loss, "weight": float(w), "samples": a.update.num_samples,
-                      "env_steps": a.env_steps, "lag": a.lag} for a, w in zip(arrivals, weights)],
-            dropped=list(self._dropped), timed_out=self._timed_out,
-            duration=now - (self._first_push or now))
+                      "env_steps": a.env_steps, "lag": a.lag, "metrics": a.metrics}
+                     for a, w in zip(arrivals, weights)],
+            dropped=list(self.round.dropped), timed_out=self.round.timed_out,
+            duration=now - (self.round.first_push or now), round_seconds=now - self.round.opened,
+            metrics=dict(self.last_round_metrics))
 
     def _observe_push(self, a: Arrival) -> None:
         self.metrics.straggler_lag.observe(a.lag)
@@ -661,7 +658,7 @@ class ParameterServerCore:
         self.metrics.workers_active.set(sum(m.active for m in self.members.values()))
 
     # ------------------------------------------------------------------ layout
-    def _set_layout(self, specs: list[Spec]) -> None:
+    def set_layout(self, specs: list[Spec]) -> None:
         self.model.set_layout(specs)
         self._accepted_layouts = {}
         self._last_layout = None
@@ -737,18 +734,33 @@ class ParameterServerCore:
     @property
     def released(self) -> int:
         """The latest released version (during a close the step thread may be past it)."""
-        return self._released if self._closing else self.model.version
+        return self.round.closes_from if self.round.closing else self.model.version
 
-    def status(self) -> pb.StatusResponse:
-        return pb.StatusResponse(
+    def status(self) -> Status:
+        now = time.monotonic()
+        return Status(
             round=self.released, version=self.released,
-            active_workers=sum(m.active for m in self.members.values()), settings=self.run_settings(),
-            workers=[pb.WorkerInfo(worker_id=m.worker_id, worker_index=m.index, name=m.name, active=m.active,
-                                   last_pushed_version=m.last_version or 0)
+            active_workers=sum(m.active for m in self.members.values()),
+            workers=[WorkerStatus(worker_id=m.worker_id, worker_index=m.index, name=m.name, active=m.active,
+                                  last_pushed_version=m.last_version or 0,
+                                  seconds_since_push=now - m.last_push_at if m.last_push_at is not None else -1.0,
+                                  pushes=m.pushes, times_dropped=m.times_dropped)
                      for m in sorted(self.members.values(), key=lambda m: m.index)],
-            last_round=self.last_round, pushes_in_round=sum(a.folded for a in self.arrivals.values()),
+            last_round=list(self.last_round), last_round_metrics=dict(self.last_round_metrics),
+            pushes_in_round=sum(a.folded for a in self.round.arrivals.values()),
             initialized=self.model.initialized, rounds_completed=self.rounds_completed,
-            stragglers_dropped=self.stragglers_dropped)
+            stragglers_dropped=self.stragglers_dropped, uptime_seconds=now - self._start)
+
+    @property
+    def arrivals(self) -> dict[str, Arrival]:
+        """The open round's pushes, by worker id."""
+        return self.round.arrivals
+
+    @property
+    def checkpoint_counters(self) -> tuple[int, int]:
+        """(rounds_completed, env_steps) a checkpoint must record: inside the closing step
+        the round's counters are not released yet."""
+        return self.counters_after_step if self.round.closing else (self.rounds_completed, self.env_steps)
 
     def close(self) -> None:
         """Unmap and remove this server's shared-memory segments."""
@@ -760,6 +772,15 @@ class ParameterServerCore:
         """Wait for background work (checkpoint writes) to finish."""
         if self._background:
             await asyncio.gather(*list(self._background), return_exceptions=True)
+
+
+def _after_release(job: Callable[[], None], version: int) -> None:
+    """Run a post-release job (a checkpoint write) and report its failure truthfully."""
+    try:
+        job()
+    except Exception:
+        log.exception("version %d: the update was applied and released, but writing its checkpoint failed; "
+                      "training goes on and the latest checkpoint on disk is older", version)
 
 
 async def _inline(payload: bytes, rest: AsyncIterator[bytes]) -> AsyncIterator[bytes]:

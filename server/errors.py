@@ -1,18 +1,17 @@
-"""Refusals of the transport-free core, each with the gRPC status it maps to.
+"""Refusals of the transport-free core: a reason and a message, nothing of gRPC.
 
-The core raises these; the servicer turns them into a status code and message
-and counts them in rlps_rejected_requests_total{reason}.
+The core raises these and changes nothing when it does. The servicer maps each
+class to a gRPC status code (`rlps.server.servicer.STATUS`), sends the reason
+as trailing metadata `rlps-reason`, and counts it in
+rlps_rejected_requests_total{reason}.
 """
 
 from __future__ import annotations
-
-import grpc
 
 
 class Refused(Exception):
     """A request the server will not act on. The model is left as it was."""
 
-    code: grpc.StatusCode = grpc.StatusCode.INVALID_ARGUMENT
     reason: str = "invalid"
 
     def __init__(self, message: str, reason: str | None = None):
@@ -22,35 +21,40 @@ class Refused(Exception):
 
 
 class InvalidUpdate(Refused):
-    code = grpc.StatusCode.INVALID_ARGUMENT
-    reason = "invalid"
+    """The request itself is malformed (bad shapes, non-finite values, ...)."""
 
 
 class StaleVersion(Refused):
-    code = grpc.StatusCode.FAILED_PRECONDITION
+    """The request is well formed but the run's state does not allow it now."""
+
     reason = "stale_version"
 
 
 class LayoutMismatch(Refused):
-    code = grpc.StatusCode.FAILED_PRECONDITION
+    """The worker's tensors differ from the run's layout."""
+
     reason = "layout_mismatch"
 
 
 class UnknownWorker(Refused):
-    code = grpc.StatusCode.NOT_FOUND
+    """Not a member (the server restarted, or Join was never called)."""
+
     reason = "unknown_worker"
 
 
 class StreamCut(Refused):
-    code = grpc.StatusCode.CANCELLED
+    """The push's stream ended before all its bytes; nothing was counted."""
+
     reason = "stream_cut"
 
 
 class HeaderTimeout(Refused):
-    code = grpc.StatusCode.DEADLINE_EXCEEDED
+    """A push sent no header (or stalled mid-stream) within its timeout."""
+
     reason = "header_timeout"
 
 
 class Unauthenticated(Refused):
-    code = grpc.StatusCode.UNAUTHENTICATED
+    """Missing or wrong bearer token."""
+
     reason = "unauthenticated"

@@ -8,6 +8,8 @@ round waits for whole rollouts.
 
 from __future__ import annotations
 
+import time
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 
 import rlps
@@ -65,3 +67,26 @@ class ServerMetrics:
             "rlps_checkpoint_write_seconds", "Time to write one checkpoint.", buckets=_SECONDS, registry=r)
         self.build = Info("rlps_build", "rlps build information.", registry=r)
         self.build.info({"version": rlps.__version__})
+
+
+class CallMetrics:
+    """rlps_grpc_requests_total{method,code}, its latency, and rejections by reason.
+
+    Shared by the interceptor (whole calls) and the Session handler (the pushes
+    and pulls inside one long-lived stream)."""
+
+    def __init__(self, metrics: ServerMetrics):
+        self.metrics = metrics
+        self._children: dict = {}
+
+    def count(self, method: str, code: grpc.StatusCode, t0: float) -> None:
+        key = (method, code)
+        children = self._children.get(key)
+        if children is None:  # labels() takes a lock and builds a key: once per (method, code)
+            children = self._children[key] = (self.metrics.grpc_requests.labels(method, code.name),
+                                              self.metrics.grpc_latency.labels(method))
+        children[0].inc()
+        children[1].observe(time.monotonic() - t0)
+
+    def reject(self, reason: str) -> None:
+        self.metrics.rejected.labels(reason).inc()

@@ -1,122 +1,104 @@
 """The gRPC servicer: a thin layer that maps messages to the core and refusals to status codes.
 
-It checks the bearer token, times and counts every call, reads the push
-header under its own timeout and turns the remaining stream into plain bytes
-for the core. No barrier or aggregation logic lives here.
+It reads the push header under its own timeout, turns the remaining stream
+into plain bytes for the core, and converts the core's dataclasses into
+rlps.v1 messages. The bearer token, call metrics and the status of a refusal
+are the interceptor's (`rlps.server.interceptor`), once for every method. No
+barrier or aggregation logic lives here.
 """
 
 from __future__ import annotations
 
 import asyncio
 import functools
-import hmac
 import time
+from dataclasses import asdict
 from typing import AsyncIterator, Iterator
 
 import grpc
 
 from rlps.server import errors
 from rlps.server.core import ParameterServerCore
+from rlps.server.metrics import CallMetrics
+from rlps.server.records import Ack, Joined, Status
 from rlps.server.released import Released
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, Encoded, chunk_data, chunk_decoder, encode_chunk
 
 
-def _handled(method: str, streaming_response: bool = False):
-    """Wrap a servicer method: auth, metrics, and Refused -> status code."""
+SERVICE_PREFIX = "/rlps.v1.ParameterServer/"
 
-    def deco(fn):
-        if streaming_response:
-            @functools.wraps(fn)
-            async def gen_wrapper(self, request, context):
-                t0, code = time.monotonic(), grpc.StatusCode.OK
-                try:
-                    self._authorize(context)
-                    async for item in fn(self, request, context):
-                        yield item
-                except errors.Refused as e:
-                    code = e.code
-                    self._reject(e, context)
-                    await context.abort(e.code, str(e))
-                except asyncio.CancelledError:
-                    code = grpc.StatusCode.CANCELLED
-                    raise
-                finally:
-                    self._count(method, code, t0)
-            return gen_wrapper
+#: The status code of each refusal of the core.
+STATUS: dict[type[errors.Refused], grpc.StatusCode] = {
+    errors.InvalidUpdate: grpc.StatusCode.INVALID_ARGUMENT,
+    errors.StaleVersion: grpc.StatusCode.FAILED_PRECONDITION,
+    errors.LayoutMismatch: grpc.StatusCode.FAILED_PRECONDITION,
+    errors.UnknownWorker: grpc.StatusCode.NOT_FOUND,
+    errors.StreamCut: grpc.StatusCode.CANCELLED,
+    errors.HeaderTimeout: grpc.StatusCode.DEADLINE_EXCEEDED,
+    errors.Unauthenticated: grpc.StatusCode.UNAUTHENTICATED,
+}
 
-        @functools.wraps(fn)
-        async def wrapper(self, request, context):
-            t0, code = time.monotonic(), grpc.StatusCode.OK
-            try:
-                self._authorize(context)
-                return await fn(self, request, context)
-            except errors.Refused as e:
-                code = e.code
-                self._reject(e, context)
-                await context.abort(e.code, str(e))
-            except asyncio.CancelledError:
-                code = grpc.StatusCode.CANCELLED
-                if method == "PushGradient":
-                    self._reject(errors.StreamCut("stream cut off mid-push"))
-                raise
-            finally:
-                self._count(method, code, t0)
-        return wrapper
 
-    return deco
+def status_of(e: errors.Refused) -> grpc.StatusCode:
+    for cls in type(e).__mro__:
+        if cls in STATUS:
+            return STATUS[cls]
+    return grpc.StatusCode.INVALID_ARGUMENT
+
+
+# ---------------------------------------------------------------- core -> rlps.v1
+def ack_proto(a: Ack) -> pb.PushResponse:
+    return pb.PushResponse(round=a.round, next_version=a.next_version, duplicate=a.duplicate)
+
+
+def run_settings(core: ParameterServerCore) -> pb.RunSettings:
+    s = core.settings
+    return pb.RunSettings(
+        barrier_size=s.barrier_size, min_workers=s.min_workers, barrier_timeout_seconds=s.barrier_timeout,
+        aggregator=s.aggregator, h=core.h, update_kind=pb.UpdateKind.Value(core.kind.upper()),
+        optimizer=s.optimizer, learning_rate=s.lr, seed=s.seed, mode=s.mode)
+
+
+def joined_proto(j: Joined, core: ParameterServerCore) -> pb.JoinResponse:
+    return pb.JoinResponse(worker_id=j.worker_id, worker_index=j.worker_index, settings=run_settings(core),
+                           tensors=[t.to_proto() for t in j.tensors], needs_initial_weights=j.needs_initial_weights,
+                           version=j.version, shm=j.shm)
+
+
+def status_proto(st: Status, core: ParameterServerCore) -> pb.StatusResponse:
+    return pb.StatusResponse(
+        round=st.round, version=st.version, active_workers=st.active_workers, settings=run_settings(core),
+        workers=[pb.WorkerInfo(**asdict(w)) for w in st.workers],
+        last_round=[pb.WorkerWeight(**asdict(w)) for w in st.last_round], pushes_in_round=st.pushes_in_round,
+        initialized=st.initialized, rounds_completed=st.rounds_completed,
+        stragglers_dropped=st.stragglers_dropped, uptime_seconds=st.uptime_seconds,
+        last_round_metrics=st.last_round_metrics)
 
 
 class ParameterServerServicer(pb_grpc.ParameterServerServicer):
-    def __init__(self, core: ParameterServerCore, token: str | None = None,
+    def __init__(self, core: ParameterServerCore, calls: CallMetrics | None = None,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES):
         self.core = core
         self.metrics = core.metrics
-        self._expected = f"Bearer {token}".encode() if token else None
+        #: Counts the pushes and pulls inside Session streams (the interceptor counts whole calls).
+        self.calls = calls or CallMetrics(core.metrics)
         self.chunk_bytes = chunk_bytes
-        self._children: dict = {}
-
-    # ------------------------------------------------------------------ helpers
-    def _authorize(self, context: grpc.aio.ServicerContext) -> None:
-        if self._expected is None:
-            return
-        got = dict(context.invocation_metadata() or ()).get("authorization")
-        if got is None:
-            raise errors.Unauthenticated("missing bearer token (metadata 'authorization: Bearer <token>')")
-        if not hmac.compare_digest(got.encode(), self._expected):
-            raise errors.Unauthenticated("wrong bearer token")
-
-    def _reject(self, e: errors.Refused, context=None) -> None:
-        self.metrics.rejected.labels(e.reason).inc()
-        if context is not None:  # machine-readable reason for clients: trailing metadata rlps-reason
-            context.set_trailing_metadata((("rlps-reason", e.reason),))
-
-    def _count(self, method: str, code: grpc.StatusCode, t0: float) -> None:
-        key = (method, code)
-        children = self._children.get(key)
-        if children is None:  # labels() takes a lock and builds a key: once per (method, code)
-            children = self._children[key] = (self.metrics.grpc_requests.labels(method, code.name),
-                                              self.metrics.grpc_latency.labels(method))
-        children[0].inc()
-        children[1].observe(time.monotonic() - t0)
 
     # ------------------------------------------------------------------- calls
-    @_handled("Join")
     async def Join(self, request: pb.JoinRequest, context) -> pb.JoinResponse:
-        return self.core.join(request.name, request.tensors,
-                              request.shm_probe if request.HasField("shm_probe") else None, request.shm_token)
+        joined = self.core.join(request.name, request.tensors,
+                                request.shm_probe if request.HasField("shm_probe") else None, request.shm_token)
+        return joined_proto(joined, self.core)
 
-    @_handled("Leave")
     async def Leave(self, request: pb.LeaveRequest, context) -> pb.LeaveResponse:
         self.core.leave(request.worker_id)
         return pb.LeaveResponse()
 
-    @_handled("GetStatus")
     async def GetStatus(self, request: pb.StatusRequest, context) -> pb.StatusResponse:
-        return self.core.status()
+        return status_proto(self.core.status(), self.core)
 
-    @_handled("PushGradient")
     async def PushGradient(self, request_iterator: AsyncIterator[pb.PushChunk], context) -> pb.PushResponse:
         stream = request_iterator.__aiter__()
         try:
@@ -134,7 +116,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             while (chunk := await self._next_data(stream)) is not None:
                 yield chunk
 
-        return await self.core.push(first.header, data())
+        return ack_proto(await self.core.push(first.header, data()))
 
     async def _next_data(self, stream) -> memoryview | None:
         """The next data chunk of a push, None at the end of the stream.
@@ -154,7 +136,6 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             raise errors.InvalidUpdate("a second header inside one push", "invalid")
         return chunk
 
-    @_handled("PullWeights", streaming_response=True)
     async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
         released = await self.core.released_version(request.min_version, request.worker_id)
         for item in self._weights(released, request, _pull_chunk, b"pull"):
@@ -194,16 +175,12 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
 
     # ------------------------------------------------------------------ session
     async def Session(self, request_iterator: AsyncIterator, context) -> AsyncIterator:
-        """One worker's long-lived stream: pushes, pulls and exchanges, answered in order."""
-        t0 = time.monotonic()
-        try:
-            self._authorize(context)
-        except errors.Refused as e:
-            self._reject(e, context)
-            self._count("Session", e.code, t0)
-            await context.abort(e.code, str(e))
+        """One worker's long-lived stream: pushes, pulls and exchanges, answered in order.
+
+        A refused operation is answered with a SessionError and the stream goes on;
+        a broken stream (a push cut off or stalled) raises, and the interceptor ends
+        the call with the refusal's status."""
         stream = request_iterator.__aiter__()
-        code = grpc.StatusCode.OK
         self.metrics.sessions_open.inc()
         try:
             while True:
@@ -235,18 +212,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                         yield item
                 else:
                     e = errors.InvalidUpdate("a session message must be push, pull or exchange", "invalid")
-                    self._reject(e)
+                    self.calls.reject(e.reason)
                     yield _session_error(e)
-        except errors.Refused as e:  # the stream itself broke (a push cut off or stalled)
-            code = e.code
-            self._reject(e, context)
-            await context.abort(e.code, str(e))
-        except asyncio.CancelledError:
-            code = grpc.StatusCode.CANCELLED
-            raise
         finally:
             self.metrics.sessions_open.dec()
-            self._count("Session", code, t0)
 
     async def _session_push(self, header: pb.PushHeader, stream) -> pb.SessionResponse:
         """One push inside a session: exactly total_bytes of data follow (none for shared memory)."""
@@ -266,16 +235,20 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         try:
             if not (header.HasField("shm") or header.data or header.total_bytes):
                 raise errors.InvalidUpdate("a push in a session must declare total_bytes", "wrong_length")
-            answer = pb.SessionResponse(ack=await self.core.push(header, data()))
+            answer = pb.SessionResponse(ack=ack_proto(await self.core.push(header, data())))
         except (errors.StreamCut, errors.HeaderTimeout) as e:
-            code = e.code
+            code = status_of(e)  # the stream broke: the interceptor refuses the whole call
             raise
         except errors.Refused as e:
-            code = e.code
-            self._reject(e)
+            code = status_of(e)
+            self.calls.reject(e.reason)
             answer = _session_error(e)
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED
+            self.calls.reject(errors.StreamCut.reason)  # the client went away mid-push
+            raise
         finally:
-            self._count("PushGradient", code, t0)
+            self.calls.count("PushGradient", code, t0)
         async for _ in data():  # the rest of a refused push's bytes
             pass
         return answer
@@ -286,14 +259,14 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             try:
                 released = await self.core.released_version(request.min_version, request.worker_id)
             except errors.Refused as e:
-                code = e.code
-                self._reject(e)
+                code = status_of(e)
+                self.calls.reject(e.reason)
                 yield _session_error(e)
                 return
             for item in self._weights(released, request, wrap or _weights_message, key):
                 yield item
         finally:
-            self._count("PullWeights", code, t0)
+            self.calls.count("PullWeights", code, t0)
 
 
 def _pull_chunk(header: pb.PullHeader) -> pb.PullChunk:
@@ -309,7 +282,7 @@ def _exchanged(ack: pb.PushResponse, header: pb.PullHeader) -> pb.SessionRespons
 
 
 def _session_error(e: errors.Refused) -> pb.SessionResponse:
-    return pb.SessionResponse(error=pb.SessionError(code=e.code.value[0], message=str(e), reason=e.reason))
+    return pb.SessionResponse(error=pb.SessionError(code=status_of(e).value[0], message=str(e), reason=e.reason))
 
 
 def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server,

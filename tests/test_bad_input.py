@@ -262,3 +262,36 @@ def test_missing_or_wrong_token(token_server, metadata, match):
     assert scrape(s)["rlps_rejected_requests_total{reason=unauthenticated}"] == 2
     ok = stub.GetStatus(pb.StatusRequest(), timeout=5, metadata=(("authorization", "Bearer s3cret"),))
     assert ok.settings.aggregator == "sum"
+
+
+@pytest.mark.parametrize("metrics, match", [
+    ({f"m{i}": 1.0 for i in range(33)}, "33 metrics; at most 32 per push"),
+    ({"approx_kl": float("nan")}, "metric 'approx_kl' is not finite: nan"),
+    ({"x" * 65: 1.0}, "1 to 64 characters"),
+])
+def test_bad_diagnostics(setup, metrics, match):
+    s, init, cs, stub = setup
+    hdr = header(init)
+    hdr.metrics.update(metrics)
+    refused(setup, C.INVALID_ARGUMENT, match, "invalid_metrics", lambda: push(stub, hdr, payload(init)))
+
+
+def test_diagnostics_are_averaged_into_the_round_and_the_status(setup):
+    s, init, cs, stub = setup
+    records = []
+    s.call(lambda: s.core.listeners.append(records.append))
+    for i, kl in enumerate((0.01, 0.03)):
+        hdr = header(init, worker=cs[i].worker_id, loss=1.0 + i)
+        hdr.metrics.update({"approx_kl": kl, **({"entropy": 0.5} if i else {})})
+        push(stub, hdr, payload(init, 0.5))
+    cs[0].pull(1)
+    st = cs[0].status()
+    assert st.last_round_metrics["approx_kl"] == pytest.approx(0.02)
+    assert st.last_round_metrics["entropy"] == 0.5  # the mean over the pushes that sent it
+    rec = s.call(lambda: records[-1])
+    assert rec.metrics == dict(st.last_round_metrics)
+    assert [w["metrics"] for w in rec.workers] == [{"approx_kl": 0.01}, {"approx_kl": 0.03, "entropy": 0.5}]
+    assert 0 <= rec.duration <= rec.round_seconds
+    workers = {w.worker_id: w for w in st.workers}
+    assert all(w.pushes == 1 and w.times_dropped == 0 and 0 <= w.seconds_since_push < 60 for w in workers.values())
+    assert st.uptime_seconds > 0

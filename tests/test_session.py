@@ -22,6 +22,8 @@ from rlps import ParameterServerClient, shm
 from rlps.client import RlpsClientError, StalePushError
 from rlps.server.app import ParameterServer, ServerConfig
 from rlps.server.core import Settings
+from rlps.server.interceptor import ServerInterceptor
+from rlps.server.metrics import CallMetrics
 from rlps.server.servicer import ParameterServerServicer, add_to_server, handlers
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
@@ -205,8 +207,9 @@ def test_client_falls_back_to_plain_calls_on_a_server_without_session():
     ps = ParameterServer(cfg)
 
     async def start():
-        server = grpc.aio.server()
-        methods = handlers(ParameterServerServicer(ps.core))
+        calls = CallMetrics(ps.core.metrics)
+        server = grpc.aio.server(interceptors=[ServerInterceptor(calls)])
+        methods = handlers(ParameterServerServicer(ps.core, calls))
         del methods["Session"]
         add_to_server(None, server, methods)
         port = server.add_insecure_port("127.0.0.1:0")

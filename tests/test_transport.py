@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import datetime
 import json
+import logging
+import shutil
 import struct
 import subprocess
 import sys
@@ -263,3 +266,27 @@ def test_client_recovers_when_the_server_resumes_from_an_older_checkpoint(tmp_pa
         assert c.pull(5).version == 2
     finally:
         d.stop()
+
+
+def test_a_failed_checkpoint_write_says_the_update_was_applied(make_server, tmp_path, caplog):
+    """The step is done before the write: the log must not claim the update was lost."""
+    ck = tmp_path / "ck"
+    s = make_server(workers=1, aggregator="sum", optimizer="sgd", lr=1.0, checkpoint_dir=str(ck),
+                    checkpoint_interval=1)
+    init = model()
+    (c,) = clients(s, 1, init)
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    c.exchange(0, g)
+    s.call(lambda: None)
+    shutil.rmtree(ck)
+    ck.write_text("not a folder")  # every later write fails
+    with caplog.at_level(logging.ERROR, logger="rlps.server"):
+        w = c.exchange(1, g)
+        asyncio.run_coroutine_threadsafe(s.core.drain(), s.loop).result(30)
+    ck.unlink()
+    ck.mkdir()  # the final checkpoint at stop can be written again
+    assert w.version == 2
+    np.testing.assert_array_equal(w.tensors["t0"], (init["t0"] - 1.0) - 1.0)  # both steps applied
+    msgs = [r.getMessage() for r in caplog.records]
+    assert any("version 2: the update was applied and released, but writing its checkpoint failed" in m
+               for m in msgs), msgs
