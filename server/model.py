@@ -87,7 +87,8 @@ class Model:
         self.tensors = {s.name: to_torch(arrays[s.name], s) for s in self.specs}
         params = [t.requires_grad_(True) for s, t in self.parameters()]
         if self.optimizer_name == "adam":
-            # eps 1e-5: the PPO setting (field notes); Adam's default 1e-8 is less stable here.
+            # eps 1e-5: the setting of the PPO implementations followed here (CleanRL,
+            # openai/baselines); Adam's default 1e-8 is less stable with PPO's gradients.
             self.optimizer = torch.optim.Adam(params, lr=self.lr, eps=1e-5)
         else:
             self.optimizer = torch.optim.SGD(params, lr=self.lr)

@@ -290,3 +290,22 @@ def test_a_failed_checkpoint_write_says_the_update_was_applied(make_server, tmp_
     msgs = [r.getMessage() for r in caplog.records]
     assert any("version 2: the update was applied and released, but writing its checkpoint failed" in m
                for m in msgs), msgs
+
+
+def test_a_second_server_on_a_busy_port_fails_to_bind_and_a_restart_binds_again():
+    """SERVER_OPTIONS turn SO_REUSEPORT off: two servers never share a port silently."""
+    from rlps.channel import SERVER_OPTIONS
+
+    async def run():
+        first = grpc.aio.server(options=SERVER_OPTIONS)
+        port = first.add_insecure_port("127.0.0.1:0")
+        await first.start()
+        with pytest.raises(RuntimeError, match="Failed to bind"):
+            grpc.aio.server(options=SERVER_OPTIONS).add_insecure_port(f"127.0.0.1:{port}")
+        await first.stop(0)
+        again = grpc.aio.server(options=SERVER_OPTIONS)
+        assert again.add_insecure_port(f"127.0.0.1:{port}") == port
+        await again.start()
+        await again.stop(0)
+
+    asyncio.run(run())

@@ -62,8 +62,8 @@ from rlps.wire import CHUNK_LIMIT
 
 #: Largest message either side accepts: one full data chunk plus room for a
 #: header with thousands of tensor specs. Models of any size travel in chunks,
-#: so the limit never has to grow with the model (field notes: raising it into
-#: the GiB range is what Flower users end up doing).
+#: so the limit never has to grow with the model (protobuf caps one message near
+#: 2 GiB, so raising the limit does not scale).
 MAX_MESSAGE_BYTES: int = CHUNK_LIMIT + 4 * 1024 * 1024
 
 #: The server's per-stream receive window (HTTP/2 SETTINGS_INITIAL_WINDOW_SIZE):
@@ -101,9 +101,10 @@ SERVER_OPTIONS: list[tuple[str, int]] = _COMMON + [
     # Accept the clients' 20 s keepalive pings without answering GOAWAY.
     ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
     ("grpc.http2.min_recv_ping_interval_without_data_ms", 10_000),
-    # No SO_REUSEPORT: a second server started on a busy port fails to bind instead
-    # of silently sharing the port with the first. A restarted server still binds at
-    # once: gRPC always sets SO_REUSEADDR on listeners
+    # No SO_REUSEPORT (gRPC turns it on by default): a second server started on a
+    # busy port fails to bind instead of silently sharing the port with the first
+    # (tests/test_transport.py checks it). A restarted server still binds at once:
+    # gRPC always sets SO_REUSEADDR on listeners
     # (src/core/lib/event_engine/posix_engine/posix_interface_posix.cc).
     ("grpc.so_reuseport", 0),
 ]
@@ -112,7 +113,8 @@ SERVER_OPTIONS: list[tuple[str, int]] = _COMMON + [
 CLIENT_OPTIONS: list[tuple[str, int]] = _COMMON + [
     ("grpc.http2.lookahead_bytes", CLIENT_STREAM_WINDOW),
     # Retries are done by the client code (idempotent pushes); gRPC never retries
-    # calls above 256 KiB anyway (field notes).
+    # calls larger than its retry buffer anyway (grpc.per_rpc_retry_buffer_size,
+    # 256 KiB by default).
     ("grpc.enable_retries", 0),
     # Reconnect quickly after a server restart instead of backing off to 2 min.
     ("grpc.initial_reconnect_backoff_ms", 200),
