@@ -12,7 +12,18 @@ import torch
 from rlps.worker.envs import OBS_NORM_COUNT, OBS_NORM_SUM, OBS_NORM_SUMSQ, ObsNorm, is_mujoco, make_env
 from rlps.worker.local import train_local
 from rlps.worker.nets import NET_SIZES, build_policy, parameter_count
-from rlps.worker.ppo import EnvState, PPOConfig, collect_rollout, compute_gae, compute_gradients, minibatch_indices
+from rlps.worker.ppo import (
+    DIAGNOSTICS,
+    EnvState,
+    PPOConfig,
+    collect_rollout,
+    compute_gae,
+    compute_gradients,
+    explained_variance,
+    minibatch_indices,
+    optimizer_step,
+    ppo_update,
+)
 
 
 @pytest.fixture(scope="module")
@@ -239,6 +250,26 @@ def test_obs_norm_statistics_are_shared_increments():
     np.testing.assert_allclose(server[OBS_NORM_SUMSQ], (data**2).sum(0))
 
 
+def test_obs_norm_fold_is_what_a_round_and_a_pull_do():
+    """local.py folds its own increments with ObsNorm.fold: the same statistics as a
+    worker whose increments the server added and that pulled them back."""
+    rng = np.random.default_rng(3)
+    local, worker = ObsNorm(3), ObsNorm(3)
+    server = worker.zeros()
+    for batch in (rng.normal(1.0, 2.0, (50, 3)), rng.normal(-2.0, 0.1, (70, 3))):
+        for o in batch:
+            local.observe(o)
+            worker.observe(o)
+        local.fold()
+        server = {k: server[k] + v for k, v in worker.increments().items()}
+        worker.load(server)
+        worker.accepted()
+        for name in ("count", "sum", "sumsq", "mean", "inv_std"):
+            np.testing.assert_array_equal(getattr(local, name), getattr(worker, name))
+        assert not any(v.any() for v in local.increments().values())
+    assert local.count[0] == 120
+
+
 def test_obs_norm_is_on_for_mujoco_only():
     assert is_mujoco("HalfCheetah-v5") and is_mujoco("HumanoidStandup-v5")
     assert not is_mujoco("CartPole-v1") and not is_mujoco("LunarLander-v3")
@@ -259,6 +290,74 @@ def test_gradients_are_clipped_and_cover_every_parameter(lunar):
     # on the rollout's own weights the ratio is 1: the surrogate is -mean(normalised adv) = 0
     assert abs(info["pg_loss"]) < 1e-5 and info["approx_kl"] < 1e-6 and info["clipfrac"] == 0.0
     assert loss == pytest.approx(info["pg_loss"] + cfg.vf_coef * info["v_loss"] - cfg.ent_coef * info["entropy"], rel=1e-5)
+
+
+def test_ppo_update_on_cartpole_reports_the_five_diagnostics(cartpole):
+    p = build_policy("small", cartpole.observation_space, cartpole.action_space, 0)
+    cfg = PPOConfig(min_steps=500, epochs=4, minibatches=2)
+    ro = collect_rollout(p, EnvState(env=cartpole, obs=cartpole.reset(seed=2)[0]), cfg, np.random.default_rng(0))
+    opt = torch.optim.Adam(p.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+    done = ppo_update(p, ro, cfg, np.random.default_rng(1), optimizer_step(opt))
+    assert done.finished and done.steps == len(done.infos) == len(done.losses) == 8
+    for info in done.infos:
+        d = {k: info[k] for k in DIAGNOSTICS}
+        assert all(math.isfinite(v) for v in d.values()), d
+        assert 0.0 <= d["entropy"] <= math.log(2) + 1e-6  # a 2-action policy
+        assert 0.0 <= d["clipfrac"] <= 1.0
+        assert d["approx_kl"] >= -1e-7  # (r - 1) - log r >= 0
+        assert d["explained_variance"] <= 1.0
+        assert d["grad_norm"] > 0.0
+    first, last = done.infos[0], done.infos[-1]
+    assert first["approx_kl"] < 1e-6 and first["clipfrac"] == 0.0  # the rollout's own weights
+    assert last["approx_kl"] > first["approx_kl"]  # the Adam steps moved the policy
+    means = done.mean_diagnostics()
+    assert set(means) == set(DIAGNOSTICS)
+    assert means["entropy"] == pytest.approx(np.mean([i["entropy"] for i in done.infos]))
+
+
+def test_explained_variance_of_the_value_function():
+    y = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert explained_variance(y, y) == pytest.approx(1.0)
+    assert explained_variance(torch.full((4,), 2.5), y) == pytest.approx(0.0)  # a constant: no better than the mean
+    assert explained_variance(-y, y) < 0.0
+    assert math.isnan(explained_variance(y, torch.ones(4)))  # constant returns: undefined
+
+
+def test_ppo_update_is_the_epochs_by_minibatches_loop(cartpole):
+    """The one driver draws the same minibatches and takes the same steps as the
+    plain loop it replaced (same seed, bit-identical weights), and stops when asked."""
+    cfg = PPOConfig(min_steps=300, epochs=3, minibatches=3)
+
+    def setup():
+        p = build_policy("small", cartpole.observation_space, cartpole.action_space, 4)
+        ro = collect_rollout(p, EnvState(env=cartpole, obs=cartpole.reset(seed=5)[0]), cfg, np.random.default_rng(6))
+        return p, ro, torch.optim.Adam(p.parameters(), lr=cfg.lr, eps=cfg.adam_eps), np.random.default_rng(7)
+
+    p1, ro1, opt1, g1 = setup()
+    losses = []
+    for _ in range(cfg.epochs):
+        for idx in minibatch_indices(len(ro1), cfg.minibatches, g1):
+            loss, _, _ = compute_gradients(p1, ro1, idx, cfg)
+            opt1.step()
+            losses.append(loss)
+    p2, ro2, opt2, g2 = setup()
+    done = ppo_update(p2, ro2, cfg, g2, optimizer_step(opt2))
+    assert done.losses == losses
+    assert all(torch.equal(a, b) for a, b in zip(p1.parameters(), p2.parameters()))
+    assert g1.random() == g2.random()  # the same draws were consumed
+
+    p3, ro3, opt3, g3 = setup()
+    seen = []
+
+    def two_then_stop(mb) -> bool:
+        seen.append((mb.epoch, mb.samples, set(mb.grads), mb.diagnostics().keys() <= set(DIAGNOSTICS)))
+        opt3.step()
+        return len(seen) < 2
+
+    done = ppo_update(p3, ro3, cfg, g3, two_then_stop)
+    assert not done.finished and done.steps == 2 and done.losses == losses[:2]
+    assert [(e, n) for e, n, _, _ in seen] == [(0, 100), (0, 100)]
+    assert all(names == {n for n, _ in p3.named_parameters()} and ok for _, _, names, ok in seen)
 
 
 # ------------------------------------------------------------------ learning

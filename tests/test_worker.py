@@ -20,7 +20,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from rlps import ParameterServerClient
 from rlps.worker.envs import OBS_NORM_COUNT, OBS_NORM_SUM, make_env
 from rlps.worker.nets import build_policy
-from rlps.worker.ppo import PPOConfig
+from rlps.worker.ppo import DIAGNOSTICS, PPOConfig
 from rlps.worker.worker import Worker, WorkerConfig
 
 # Short rollouts keep every case to a few seconds; the rule itself (>= 2 episodes
@@ -105,6 +105,11 @@ def test_environment_runs_rounds(make_server, tmp_path, env_id, kwargs, net, agg
     assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws), [(r["round"], r["env_steps"], [(x["id"], x["env_steps"]) for x in r["workers"]]) for r in recs]
     for r in recs:
         assert all(math.isfinite(x["reward"]) and math.isfinite(x["loss"]) for x in r["workers"])
+        # each push carries its update's PPO diagnostics (explained variance only when finite)
+        for x in r["workers"]:
+            assert set(DIAGNOSTICS) - {"explained_variance"} <= set(x["metrics"]) <= set(DIAGNOSTICS), x
+        assert r["metrics"] == pytest.approx(
+            {k: np.mean([x["metrics"][k] for x in r["workers"] if k in x["metrics"]]) for k in r["metrics"]})
     # the reward pushed with a rollout is the mean return of its finished episodes
     assert all(len(w.returns) >= 4 for w in ws)
 
@@ -123,17 +128,21 @@ def test_fedavg_pushes_parameters(make_server, tmp_path):
                      ppo={"lr": 1e-3})
     final_weights(s, 2)  # pushes are acknowledged once folded: wait for the last release
     st = s.call(s.core.status)
-    assert st.settings.update_kind == 2  # PARAMETERS
+    with ParameterServerClient(s.address, name="reader", timeout=10) as c:
+        assert c.status().settings.update_kind == 2  # PARAMETERS
     assert st.rounds_completed == 2 and all(w.rounds == 2 for w in ws)
     # one push per rollout, weighted by the rollout's size (= its new env steps)
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     for r in recs:
         assert all(x["samples"] == x["env_steps"] >= 200 for x in r["workers"])
+        # the mean diagnostics of the local epochs: after 2 Adam steps the policy has moved
+        assert all(x["metrics"]["approx_kl"] > 0 and set(x["metrics"]) <= set(DIAGNOSTICS) for x in r["workers"])
     assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws), [(r["round"], r["env_steps"], [(x["id"], x["env_steps"]) for x in r["workers"]]) for r in recs]
 
 
-def test_metrics_endpoint(make_server):
-    s = make_server(workers=1, aggregator="avg", barrier_timeout=60)
+def test_metrics_endpoint(make_server, tmp_path):
+    log = tmp_path / "rounds.jsonl"
+    s = make_server(workers=1, aggregator="avg", barrier_timeout=60, round_log=str(log))
     port = free_port()
     (w,) = run_workers(s, 1, env_id="CartPole-v1", metrics_port=port, max_rounds=2)
     text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
@@ -145,6 +154,14 @@ def test_metrics_endpoint(make_server):
     assert samples["rlps_worker_exchange_seconds_count"] == 1  # push, then the next weights
     assert samples["rlps_worker_push_seconds_count"] == 1  # the last push waits for nothing
     assert samples["rlps_worker_pull_seconds_count"] == 1  # the first pull
+    # one gauge per PPO diagnostic, holding the latest push's value (the round log's)
+    final_weights(s, 2)
+    last = json.loads(log.read_text().splitlines()[-1])["workers"][0]["metrics"]
+    assert set(last) == set(DIAGNOSTICS)
+    for name in DIAGNOSTICS:
+        assert samples[f"rlps_worker_ppo_{name}"] == pytest.approx(last[name]), name
+    assert 0 <= samples["rlps_worker_ppo_entropy"] <= math.log(2) + 1e-6
+    assert 0 <= samples["rlps_worker_ppo_clipfrac"] <= 1 and samples["rlps_worker_ppo_explained_variance"] <= 1
 
 
 def test_same_seed_same_weights(make_server):

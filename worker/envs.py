@@ -143,6 +143,15 @@ class ObsNorm:
         self.d_sum[:] = 0.0
         self.d_sumsq[:] = 0.0
 
+    def fold(self) -> None:
+        """Add the pending increments to the statistics and start a new batch: what the
+        server's round and the pull that follows do, for a single process that is its
+        own server (``local.py``)."""
+        inc = self.increments()
+        self.load({OBS_NORM_COUNT: self.count + inc[OBS_NORM_COUNT], OBS_NORM_SUM: self.sum + inc[OBS_NORM_SUM],
+                   OBS_NORM_SUMSQ: self.sumsq + inc[OBS_NORM_SUMSQ]})
+        self.accepted()
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """Normalise with the global statistics; float32 for the network."""
         o = (np.asarray(obs, np.float64).reshape(self.obs_dim) - self.mean) * self.inv_std

@@ -1,11 +1,11 @@
 """Single-process PPO: the same ppo.py functions and hyperparameters as the
 distributed worker, with a local Adam taking the step the server would take.
 
-Per rollout: K epochs x M minibatches, each one ``compute_gradients`` on the
-current weights followed by one Adam step (the server does exactly one
-optimizer step per round). It is the wall-clock baseline of the bench and the
-learning test: a distributed run with one worker and the server's Adam should
-follow the same curve.
+Per rollout: ``ppo_update`` (K epochs x M minibatches) with a local Adam step
+as its step function (the server does exactly one optimizer step per round),
+and the observation statistics folded in as the server would fold them. It is
+the wall-clock baseline of the bench and the learning test: a distributed run
+with one worker and the server's Adam should follow the same curve.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import torch
 
 from rlps.worker.envs import ObsNorm, make_env
 from rlps.worker.nets import build_policy
-from rlps.worker.ppo import EnvState, PPOConfig, collect_rollout, compute_gradients, minibatch_indices
+from rlps.worker.ppo import EnvState, PPOConfig, collect_rollout, optimizer_step, ppo_update
 
 
 @dataclass
@@ -33,6 +33,7 @@ class LocalResult:
     seconds: float
     running_return: float     # mean return of the last ``window`` finished episodes
     history: list[tuple[int, float, float]] = field(default_factory=list)  # (env_steps, rollout mean return, seconds)
+    diagnostics: list[dict[str, float]] = field(default_factory=list)  # per rollout: mean over its updates
 
 
 def train_local(
@@ -59,20 +60,18 @@ def train_local(
     gen = np.random.default_rng(int(wseed[1]))
     norm = ObsNorm(policy.obs_dim) if obs_norm else None
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+    step = optimizer_step(opt)
     state = EnvState.start(env)
     recent: deque[float] = deque(maxlen=window)
     hist: list[tuple[int, float, float]] = []
+    diagnostics: list[dict[str, float]] = []
     updates = rollouts = steps = 0
     t0 = time.perf_counter()
     solved = False
     while updates < max_updates:
         ro = collect_rollout(policy, state, cfg, gen, norm)
-        if norm is not None:  # a single process is its own server: fold the increments in at once
-            norm.count += norm.d_count
-            norm.sum += norm.d_sum
-            norm.sumsq += norm.d_sumsq
-            norm.accepted()
-            norm._refresh()
+        if norm is not None:
+            norm.fold()
         rollouts += 1
         steps += ro.env_steps
         recent.extend(ro.episode_returns)
@@ -85,11 +84,9 @@ def train_local(
             break
         if (max_env_steps and steps >= max_env_steps) or (max_seconds and time.perf_counter() - t0 >= max_seconds):
             break
-        for _ in range(cfg.epochs):
-            for idx in minibatch_indices(len(ro), cfg.minibatches, gen):
-                compute_gradients(policy, ro, idx, cfg)
-                opt.step()
-                updates += 1
+        done = ppo_update(policy, ro, cfg, gen, step)
+        updates += done.steps
+        diagnostics.append(done.mean_diagnostics())
     env.close()
     return LocalResult(
         solved=solved,
@@ -99,6 +96,7 @@ def train_local(
         seconds=time.perf_counter() - t0,
         running_return=float(np.mean(recent)) if recent else float("nan"),
         history=hist,
+        diagnostics=diagnostics,
     )
 
 

@@ -2,10 +2,13 @@
 
 What a worker does with this file, per the paper's "Parameter worker algorithm
 Step": collect a rollout with the weights it pulled (``collect_rollout``), then
-for each of K epochs (and each minibatch) compute the loss and the gradient with
-the CURRENT weights on that rollout (``compute_gradients``) and hand the
-gradient to the parameter server. The PPO ratio always uses the rollout's old
-log-probs, so later epochs are the usual clipped off-policy correction.
+run ``ppo_update``: for each of K epochs (and each minibatch) compute the loss
+and the gradient with the CURRENT weights on that rollout
+(``compute_gradients``) and hand it to a step function. The distributed worker's
+step pushes the gradient to the parameter server and loads the next version;
+``local.py`` (and FedAvg's local epochs) step a local Adam instead. The PPO
+ratio always uses the rollout's old log-probs, so later epochs are the usual
+clipped off-policy correction.
 
 Rollout rule (paper: "two episodes or 2000 timesteps, whichever happens last").
   Step ONE environment until at least ``min_episodes`` episodes have finished AND
@@ -30,6 +33,15 @@ leaves the worker.
 
 Reward pushed = mean episodic (undiscounted, unscaled) return of the episodes
 that finished during the rollout.
+
+Diagnostics of each minibatch update (``DIAGNOSTICS``, CleanRL's definitions),
+computed before the step with the weights the gradient is taken at: approx_kl
+(mean of (ratio - 1) - log ratio), clipfrac (share of samples with
+|ratio - 1| > clip), entropy (mean policy entropy), explained_variance
+(1 - Var[returns - V] / Var[returns] on the minibatch, V under the current
+weights; CleanRL uses the rollout's values on the whole batch, which is the
+same thing on the first epoch with one minibatch) and grad_norm (global norm
+before clipping).
 """
 
 from __future__ import annotations
@@ -37,6 +49,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -254,8 +267,19 @@ def ppo_loss(policy: ActorCritic, rollout: Rollout, idx: torch.Tensor, cfg: PPOC
             "entropy": float(ent),
             "approx_kl": float(((ratio - 1) - logratio).mean()),
             "clipfrac": float(((ratio - 1.0).abs() > cfg.clip_coef).float().mean()),
+            "explained_variance": explained_variance(newvalue, rollout.returns[idx]),
         }
     return loss, info
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """1 - Var[returns - values] / Var[returns]: 1 is a perfect critic, 0 no better
+    than a constant, negative worse; nan when the returns do not vary."""
+    y, v = returns.detach().double(), values.detach().double()
+    var_y = float(y.var(correction=0)) if y.numel() > 1 else 0.0
+    if var_y == 0.0:
+        return math.nan
+    return 1.0 - float((y - v).var(correction=0)) / var_y
 
 
 def compute_gradients(
@@ -273,3 +297,85 @@ def compute_gradients(
     for name, p in policy.named_parameters():
         grads[name] = p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p)
     return float(loss.detach()), grads, info
+
+
+# --------------------------------------------------------------------------- the update
+
+#: The per-update diagnostics a worker reports (Prometheus, PushHeader.metrics, TensorBoard).
+DIAGNOSTICS = ("approx_kl", "clipfrac", "entropy", "explained_variance", "grad_norm")
+
+
+@dataclass
+class Minibatch:
+    """One minibatch update of ``ppo_update``, as handed to the step function."""
+
+    epoch: int
+    samples: int                      # minibatch size
+    loss: float
+    grads: dict[str, torch.Tensor]    # after the global grad-norm clip (also left in ``.grad``)
+    info: dict[str, float]            # pg_loss, v_loss and the DIAGNOSTICS
+
+    def diagnostics(self) -> dict[str, float]:
+        """The DIAGNOSTICS of this update that are finite (a push carries finite values only)."""
+        return finite_diagnostics(self.info)
+
+
+#: What ``ppo_update`` calls after each gradient: apply it; False stops the update.
+Step = Callable[[Minibatch], bool]
+
+
+@dataclass
+class UpdateResult:
+    """What ``ppo_update`` did: the losses and diagnostics of the steps it took."""
+
+    steps: int = 0
+    finished: bool = True             # False: the step function asked to stop
+    losses: list[float] = field(default_factory=list)
+    infos: list[dict[str, float]] = field(default_factory=list)
+
+    def mean_diagnostics(self) -> dict[str, float]:
+        """Mean of each diagnostic over the updates where it was finite."""
+        out = {}
+        for name in DIAGNOSTICS:
+            xs = [i[name] for i in self.infos if math.isfinite(i.get(name, math.nan))]
+            if xs:
+                out[name] = float(np.mean(xs))
+        return out
+
+
+def finite_diagnostics(info: dict[str, float]) -> dict[str, float]:
+    return {k: float(info[k]) for k in DIAGNOSTICS if k in info and math.isfinite(info[k])}
+
+
+def optimizer_step(opt: torch.optim.Optimizer) -> Step:
+    """The step of single-process PPO and of FedAvg's local epochs: one optimizer
+    step on the gradients ``compute_gradients`` left in ``.grad``."""
+
+    def step(mb: Minibatch) -> bool:
+        opt.step()
+        return True
+
+    return step
+
+
+def ppo_update(policy: ActorCritic, rollout: Rollout, cfg: PPOConfig, rng: np.random.Generator,
+               step: Step) -> UpdateResult:
+    """K epochs x M minibatches of PPO on one rollout; ``step`` applies each gradient.
+
+    Each epoch draws a fresh split of the rollout from ``rng``; each minibatch's
+    loss and gradient are computed with the policy's weights as the previous
+    step left them (a local optimizer step, or the next version pulled from the
+    server). One function for every caller keeps the order of random draws, and
+    so the runs of a seed, the same.
+    """
+    result = UpdateResult()
+    for epoch in range(cfg.epochs):
+        for idx in minibatch_indices(len(rollout), cfg.minibatches, rng):
+            loss, grads, info = compute_gradients(policy, rollout, idx, cfg)
+            result.steps += 1
+            result.losses.append(loss)
+            result.infos.append(info)
+            if not step(Minibatch(epoch, len(idx), loss, grads, info)):
+                result.finished = False
+                return result
+    return result

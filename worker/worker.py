@@ -3,17 +3,27 @@
     join -> (propose initial weights if the server holds none) -> pull
     repeat:
         collect a rollout with the pulled weights
-        for each of K epochs, for each of M minibatches:
+        ppo_update: for each of K epochs, for each of M minibatches:
             loss, gradient = PPO on the rollout with the CURRENT weights
-            push(version pulled, reward = mean episodic return of the rollout,
-                 loss, num_samples, env_steps = new env steps on the first push
-                 of the rollout and 0 after)
-            pull(min_version = version + 1)      # waits at the server's barrier
-            load the new weights
+            step = push(version pulled, reward = mean episodic return of the rollout,
+                        loss, num_samples, env_steps = new env steps on the first push
+                        of the rollout and 0 after, metrics = that update's diagnostics)
+                   pull(min_version = version + 1)      # waits at the server's barrier
+                   load the new weights
 
-FedAvg (the server's ``update_kind`` is "parameters"): K x M local Adam steps
-(the worker's ``lr``) on the rollout starting from the pulled weights, then ONE
-push of the resulting parameters weighted by ``num_samples``.
+FedAvg (the server's ``update_kind`` is "parameters"): ``ppo_update`` with K x M
+local Adam steps (the worker's ``lr``) on the rollout starting from the pulled
+weights, then ONE push of the resulting parameters weighted by ``num_samples``,
+whose metrics are the MEAN of the diagnostics over those local updates.
+
+PPO diagnostics (``ppo.DIAGNOSTICS``) go to the push's ``metrics`` (the server
+averages them per round into the round log and TensorBoard) and to one
+Prometheus gauge each, ``rlps_worker_ppo_<name>`` (approx_kl, clipfrac, entropy,
+explained_variance, grad_norm), holding the values of the latest push. Separate
+gauges rather than one gauge with a ``name`` label: the five have different
+units, and a sum or mean over a label must make sense (Prometheus' naming
+guidance). A diagnostic that is not finite (explained variance of constant
+returns) is left out of the push and leaves its gauge as it was.
 
 The worker is stateless: everything it needs is on the server. Killed and
 restarted under the same ``--name`` it joins again (same id and index, hence
@@ -43,10 +53,26 @@ import torch
 
 from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_env, seed_env
 from rlps.worker.nets import ActorCritic, build_policy, parameter_count
-from rlps.worker.ppo import EnvState, PPOConfig, Rollout, collect_rollout, compute_gradients, minibatch_indices
+from rlps.worker.ppo import (
+    DIAGNOSTICS,
+    EnvState,
+    Minibatch,
+    PPOConfig,
+    Rollout,
+    collect_rollout,
+    optimizer_step,
+    ppo_update,
+)
 
 RETURN_BUCKETS = (-1000, -300, -100, -30, 0, 30, 100, 200, 300, 500, 1000, 3000, 1e4, 3e4, 1e5, 3e5)
 SECONDS_BUCKETS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1, 3, 10, 30, 100, 300)
+PPO_HELP = {
+    "approx_kl": "approximate KL divergence between the rollout's policy and the current one",
+    "clipfrac": "fraction of samples whose probability ratio was clipped",
+    "entropy": "mean policy entropy",
+    "explained_variance": "explained variance of the value function (1 - Var[returns - V] / Var[returns])",
+    "grad_norm": "global gradient norm before clipping",
+}
 
 
 @dataclass
@@ -114,16 +140,21 @@ class WorkerMetrics:
         )
         self.pushes = Counter("rlps_worker_pushes", "Pushes accepted by the server", registry=r)
         self.stale_pushes = Counter("rlps_worker_stale_pushes", "Pushes refused as stale", registry=r)
+        self.ppo = {
+            name: Gauge(f"rlps_worker_ppo_{name}", f"PPO {PPO_HELP[name]} of the latest pushed update", registry=r)
+            for name in DIAGNOSTICS
+        }
+
+    def diagnostics(self, values: dict[str, float]) -> None:
+        """Set the PPO gauges from one push's diagnostics."""
+        for name, v in values.items():
+            if name in self.ppo:
+                self.ppo[name].set(v)
 
     def serve(self, port: int) -> None:
         from prometheus_client import start_http_server
 
         start_http_server(port, registry=self.registry)
-
-
-class Stop(BaseException):
-    """Raised from the SIGTERM/SIGINT handler; a BaseException so that no retry
-    loop catching Exception swallows it."""
 
 
 def worker_seeds(run_seed: int, index: int) -> tuple[int, int]:
@@ -174,17 +205,12 @@ class Worker:
         torch.set_num_threads(max(1, cfg.torch_threads))
         stop = {"flag": False}
 
-        holder: dict[str, Any] = {}
-
         def handler(signum: int, frame: Any) -> None:
             # Never raise inside gRPC's wait (it can leave the channel hung): cancel the
             # call in flight instead; the loop sees the flag and leaves.
             if not stop["flag"]:
                 stop["flag"] = True
-                if "client" in holder:
-                    holder["client"].cancel()
-                else:
-                    raise Stop()
+                client.cancel()
 
         if cfg.metrics_port:
             self.metrics.serve(cfg.metrics_port)
@@ -204,7 +230,6 @@ class Worker:
             pull_timeout=cfg.pull_timeout,
             recycle=True,  # pulled weights are copied into the policy at once
         )
-        holder["client"] = client
         old = {}
         if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
             old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
@@ -233,8 +258,6 @@ class Worker:
             gen = np.random.default_rng(sample_seed)
             fedavg = str(info.settings.update_kind).lower().endswith("parameters")
             self.loop(client, env, policy, norm, gen, fedavg)
-        except Stop:
-            self.log("signal received: leaving the run")
         except RlpsClientError as e:
             if not stop["flag"]:
                 print(f"rlps worker: {e}", file=sys.stderr, flush=True)
@@ -286,30 +309,29 @@ class Worker:
                 return
 
     def gradient_rounds(self, client, policy, norm, ro: Rollout, gen, w, reward):
-        """K epochs x M minibatches: one gradient push (one server round) each."""
-        ppo = self.cfg.ppo
-        for _ in range(ppo.epochs):
-            for idx in minibatch_indices(len(ro), ppo.minibatches, gen):
-                loss, grads, _ = compute_gradients(policy, ro, idx, ppo)
-                w = self.exchange(client, policy, norm, w, grads, reward, loss, len(idx), "gradient")
-                if w is None:
-                    return None
+        """``ppo_update`` whose step is a push-and-pull: one gradient push (one server
+        round) per minibatch update, carrying that update's diagnostics."""
+
+        def push_and_pull(mb: Minibatch) -> bool:
+            nonlocal w
+            w = self.exchange(client, policy, norm, w, mb.grads, reward, mb.loss, mb.samples, "gradient",
+                              mb.diagnostics())
+            return w is not None
+
+        ppo_update(policy, ro, self.cfg.ppo, gen, push_and_pull)
         return w
 
     def fedavg_round(self, client, policy, norm, ro: Rollout, gen, w, reward):
-        """FedAvg: local Adam steps on the rollout, then one push of the parameters."""
+        """FedAvg: ``ppo_update`` with local Adam steps, then one push of the parameters
+        carrying the mean diagnostics of those steps."""
         ppo = self.cfg.ppo
         opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
-        losses = []
-        for _ in range(ppo.epochs):
-            for idx in minibatch_indices(len(ro), ppo.minibatches, gen):
-                loss, _, _ = compute_gradients(policy, ro, idx, ppo)
-                opt.step()
-                losses.append(loss)
+        done = ppo_update(policy, ro, ppo, gen, optimizer_step(opt))
         params = {n: p.detach().clone() for n, p in policy.named_parameters()}
-        return self.exchange(client, policy, norm, w, params, reward, float(np.mean(losses)), len(ro), "parameters")
+        return self.exchange(client, policy, norm, w, params, reward, float(np.mean(done.losses)), len(ro),
+                             "parameters", done.mean_diagnostics())
 
-    def exchange(self, client, policy, norm, w, update, reward, loss, samples, kind):
+    def exchange(self, client, policy, norm, w, update, reward, loss, samples, kind, metrics=None):
         """Push one update for w.version and load the next version, in one exchange.
 
         A stale push (the round closed without us) loads the latest weights that came
@@ -321,15 +343,18 @@ class Worker:
         from rlps.client import RlpsClientError, StalePushError
 
         tensors = self.with_statistics(update, norm)
+        metrics = dict(metrics or {})
+        self.metrics.diagnostics(metrics)
         if self.cfg.max_rounds and self.rounds + 1 >= self.cfg.max_rounds:
-            self.accepted(norm, self.push(client, w.version, tensors, reward, loss, samples, kind))
+            self.accepted(norm, self.push(client, w.version, tensors, reward, loss, samples, kind, metrics))
             return None
         t0 = time.perf_counter()
         try:
             while True:
                 try:
                     new = client.exchange(w.version, tensors, reward=float(reward), loss=float(loss),
-                                          num_samples=int(samples), kind=kind, env_steps=int(self.pending_steps))
+                                          num_samples=int(samples), kind=kind, env_steps=int(self.pending_steps),
+                                          metrics=metrics)
                     break
                 except StalePushError:
                     raise
@@ -354,7 +379,8 @@ class Worker:
 
     # ----------------------------------------------------------------- calls
 
-    def push(self, client, version: int, tensors, reward: float, loss: float, num_samples: int, kind: str):
+    def push(self, client, version: int, tensors, reward: float, loss: float, num_samples: int, kind: str,
+             metrics: dict[str, float] | None = None):
         t0 = time.perf_counter()
         try:
             return client.push(
@@ -365,6 +391,7 @@ class Worker:
                 num_samples=int(num_samples),
                 kind=kind,
                 env_steps=int(self.pending_steps),
+                metrics=metrics,
             )
         finally:
             self.metrics.push_seconds.observe(time.perf_counter() - t0)

@@ -470,7 +470,8 @@ class ParameterServerClient:
         return self._weights(header, buf)
 
     def _header(self, version: int, specs: list[Spec], views: list[memoryview], *, reward: float, loss: float,
-                num_samples: int, kind: str, env_steps: int, session: bool = False) -> pb.PushHeader:
+                num_samples: int, kind: str, env_steps: int, metrics: Mapping[str, float] | None = None,
+                session: bool = False) -> pb.PushHeader:
         """The push's header; on the same host the bytes go to shared memory, and small
         pushes on a session travel inside it (servers with Session accept both)."""
         header = pb.PushHeader()
@@ -478,6 +479,8 @@ class ParameterServerClient:
         header.worker_id, header.version = self.worker_id, int(version)
         header.reward, header.loss = float(reward), float(loss)
         header.num_samples, header.kind, header.env_steps = int(num_samples), _KINDS[kind], int(env_steps)
+        if metrics:  # set on this push's copy only: the cached template never holds metrics
+            header.metrics.update({str(k): float(v) for k, v in metrics.items()})
         header.total_bytes = sum(len(v) for v in views)
         if self._shm_ok and self._stage_in_shm(views):
             header.shm.name, header.shm.offset, header.shm.length = self._push_segment.name, 0, header.total_bytes
@@ -520,13 +523,20 @@ class ParameterServerClient:
         return PushResult(r.round, r.next_version, r.duplicate)
 
     def push(self, version: int, tensors: Mapping[str, object], *, reward: float = 0.0, loss: float = 0.0,
-             num_samples: int = 0, kind: str = "gradient", env_steps: int = 0) -> PushResult:
-        """Push one update for `version`; safe to retry (the server deduplicates)."""
+             num_samples: int = 0, kind: str = "gradient", env_steps: int = 0,
+             metrics: Mapping[str, float] | None = None) -> PushResult:
+        """Push one update for `version`; safe to retry (the server deduplicates).
+
+        `metrics`: optional diagnostics of the update by name (PushHeader.metrics; at
+        most 32, names of at most 64 characters, finite values), averaged per round by
+        the server into the round log and TensorBoard.
+        """
         if self.worker_id is None:
             raise RuntimeError("join() first")
         specs = self._join_specs or specs_of(tensors)
         views = payload_views(specs, tensors)
-        meta = dict(reward=reward, loss=loss, num_samples=num_samples, kind=kind, env_steps=env_steps)
+        meta = dict(reward=reward, loss=loss, num_samples=num_samples, kind=kind, env_steps=env_steps,
+                    metrics=metrics)
 
         def in_session(sess: Session) -> PushResult:
             self._send_push(sess, "push", self._header(version, specs, views, **meta, session=True), views)
@@ -561,11 +571,11 @@ class ParameterServerClient:
 
     def exchange(self, version: int, tensors: Mapping[str, object], *, reward: float = 0.0, loss: float = 0.0,
                  num_samples: int = 0, kind: str = "gradient", env_steps: int = 0,
-                 timeout: float | None = None) -> Weights:
+                 metrics: Mapping[str, float] | None = None, timeout: float | None = None) -> Weights:
         """Push one update for `version` and return the next released weights (one round trip).
 
         The same as push() then pull(next_version), in one message each way on the
-        session. A stale push raises StalePushError with `weights` set to the latest
+        session (`metrics` as in push()). A stale push raises StalePushError with `weights` set to the latest
         released weights. `timeout` (default push_timeout + pull_timeout) bounds the
         whole call; after DEADLINE_EXCEEDED it is safe to call again (the server
         deduplicates the push).
@@ -574,7 +584,8 @@ class ParameterServerClient:
             raise RuntimeError("join() first")
         specs = self._join_specs or specs_of(tensors)
         views = payload_views(specs, tensors)
-        meta = dict(reward=reward, loss=loss, num_samples=num_samples, kind=kind, env_steps=env_steps)
+        meta = dict(reward=reward, loss=loss, num_samples=num_samples, kind=kind, env_steps=env_steps,
+                    metrics=metrics)
         deadline = (timeout if timeout is not None else self.push_timeout + self.pull_timeout)
         refusal: list[SessionRefused] = []
 
