@@ -13,7 +13,7 @@ import asyncio
 import functools
 import time
 from dataclasses import asdict
-from typing import AsyncIterator, Iterator
+from typing import AsyncIterator
 
 import grpc
 
@@ -28,6 +28,8 @@ from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, Encoded, chunk_data, ch
 
 
 SERVICE_PREFIX = "/rlps.v1.ParameterServer/"
+#: Pulls that stream data at the same time; the others wait after their header.
+PULL_STREAMS = 4
 
 #: The status code of each refusal of the core.
 STATUS: dict[type[errors.Refused], grpc.StatusCode] = {
@@ -85,6 +87,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         #: Counts the pushes and pulls inside Session streams (the interceptor counts whole calls).
         self.calls = calls or CallMetrics(core.metrics)
         self.chunk_bytes = chunk_bytes
+        # Every streaming pull keeps a chunk or two queued in gRPC until the worker's
+        # window takes them: 256 pulls at once would hold the model several times over.
+        # A few at a time keep memory flat in k and still fill the link.
+        self._streaming = asyncio.Semaphore(PULL_STREAMS)
 
     # ------------------------------------------------------------------- calls
     async def Join(self, request: pb.JoinRequest, context) -> pb.JoinResponse:
@@ -138,10 +144,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
 
     async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
         released = await self.core.released_version(request.min_version, request.worker_id)
-        for item in self._weights(released, request, _pull_chunk, b"pull"):
+        async for item in self._weights(released, request, _pull_chunk, b"pull"):
             yield item
 
-    def _weights(self, released: Released, request: pb.PullRequest, wrap, key: bytes) -> Iterator:
+    async def _weights(self, released: Released, request: pb.PullRequest, wrap, key: bytes) -> AsyncIterator:
         """A released version as a header plus data chunks, or one message naming its
         shared-memory slot (worker negotiated shared memory) or carrying it inline.
 
@@ -165,6 +171,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         yield encoded
         if mode != "stream":
             return
+        slot = await self._stream_slot()
         released.hold()  # the slot is not reused while this pull streams from it
         try:
             view, step = released.view, self.chunk_bytes
@@ -172,6 +179,19 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 yield view[pos:pos + step]  # encode_chunk writes it as a data message
         finally:
             released.drop()
+            if slot:
+                self._streaming.release()
+
+    async def _stream_slot(self) -> bool:
+        """Wait for one of the PULL_STREAMS turns to stream. A worker that stops reading
+        holds its turn until its deadline or keepalive ends the call; so that such
+        workers cannot stall every pull, a pull that waited the header timeout streams
+        anyway (False: without a turn)."""
+        try:
+            await asyncio.wait_for(self._streaming.acquire(), self.core.settings.header_timeout)
+            return True
+        except asyncio.TimeoutError:
+            return False
 
     # ------------------------------------------------------------------ session
     async def Session(self, request_iterator: AsyncIterator, context) -> AsyncIterator:
@@ -263,7 +283,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 self.calls.reject(e.reason)
                 yield _session_error(e)
                 return
-            for item in self._weights(released, request, wrap or _weights_message, key):
+            async for item in self._weights(released, request, wrap or _weights_message, key):
                 yield item
         finally:
             self.calls.count("PullWeights", code, t0)

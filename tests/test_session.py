@@ -318,3 +318,27 @@ def test_a_segment_the_server_cannot_open_falls_back_to_the_stream(make_server):
     m = scrape(s)
     assert m["rlps_rejected_requests_total{reason=shm_unavailable}"] == 1
     assert m["rlps_shm_bytes_total{direction=push}"] == before and not c._shm_ok
+
+
+def test_pulls_stream_a_few_at_a_time_and_stalled_readers_cannot_block_the_rest(make_server):
+    """PULL_STREAMS pulls stream at once; workers that stop reading hold their turns only
+    until the header timeout, then the next pull streams anyway."""
+    from rlps.server.servicer import PULL_STREAMS
+
+    s = make_server(workers=1, aggregator="sum", header_timeout=1.0)
+    init = {"t0": np.arange(4_000_000, dtype=np.float32)}  # 16 MB: more than the windows hold
+    (c,) = clients(s, 1, init, shm=False)
+    channel = grpc.insecure_channel(s.address)
+    stub = pb_grpc.ParameterServerStub(channel)
+    stalled = [stub.PullWeights(pb.PullRequest(worker_id=c.worker_id), timeout=60) for _ in range(PULL_STREAMS)]
+    try:
+        for call in stalled:
+            next(call)  # the header; then this reader stops
+        t0 = time.monotonic()
+        w = c.pull(0, timeout=20)
+        assert time.monotonic() - t0 < 15
+        np.testing.assert_array_equal(w.tensors["t0"], init["t0"])
+    finally:
+        for call in stalled:
+            call.cancel()
+        channel.close()
