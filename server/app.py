@@ -94,7 +94,7 @@ class ParameterServer:
         if self.round_log:
             self.core.listeners.append(self.round_log)
         self.tensorboard = None
-        if cfg.tensorboard:  # imported only when asked for: TensorBoard takes a second to load
+        if cfg.tensorboard:  # imported only when asked for (torch.utils.tensorboard: ~0.13 s on top of torch)
             from rlps.server.tensorboard import TensorBoardLog
 
             self.tensorboard = TensorBoardLog(cfg.tensorboard)
