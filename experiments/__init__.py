@@ -1,16 +1,29 @@
 """rlps.experiments: ``rlps experiment`` (run a grid of trainings) and ``rlps report`` (the paper's tables).
 
-* ``grid``   - environments x rules x nets x seeds, presets ``paper`` and ``quick``, grid files
-* ``runner`` - launches ``rlps train`` per run, resumable, with a rich progress view
-* ``logs``   - reads an experiment folder (round logs, done markers)
-* ``stats``  - the numbers (R̄, R̄_end, % of Baseline-sum, steps to threshold, spread, rliable IQM / P(improvement))
-* ``report`` - REPORT.md and PNG figures
+What the paper fixes:
 
-For rlps.cli::
+* ``paper``     - its names for the rules (checked against the server's registry), its thresholds, its order
 
-    from rlps.experiments import runner, report
-    p = sub.add_parser("experiment"); runner.add_arguments(p); p.set_defaults(func=runner.run)
-    p = sub.add_parser("report");     report.add_arguments(p); p.set_defaults(func=report.run)
+``rlps experiment`` (entry points ``runner.add_arguments`` / ``runner.run``):
+
+* ``grid``      - environments x rules x nets x seeds, presets ``paper`` and ``quick``, grid files
+* ``store``     - the experiment folder: experiment.json, status.json, done markers, the lock
+* ``procs``     - one run's processes: start ``rlps train``, reap, stop, find stragglers by marker
+* ``tail``      - follows a growing round log
+* ``views``     - progress, plain lines or rich
+* ``scheduler`` - runs a list of runs, N at a time, until done or signalled
+* ``estimate``  - ``--estimate``: short real runs, the grid's expected duration
+* ``runner``    - the command line
+
+``rlps report`` (entry points ``report.add_arguments`` / ``report.run``):
+
+* ``logs``      - reads an experiment folder (round logs, done markers)
+* ``stats``     - the numbers (R̄, R̄_end, % of Baseline-sum, steps to threshold, spread, rliable IQM / P(improvement))
+* ``cells``     - those numbers per (environment, network), shared by tables and figures
+* ``markdown``  - number formats, tables, definitions, the experiment folder as a portable path
+* ``tables``    - the report's tables
+* ``figures``   - the PNG figures (matplotlib)
+* ``report``    - REPORT.md: the sections in order, and the command line
 
 ``python -m rlps.experiments experiment|report ...`` works without rlps.cli.
 """

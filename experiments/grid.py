@@ -29,18 +29,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from rlps.cli.flags import load_mapping
 
-#: Rule names of ``rlps.server.rules`` in the order of the paper's tables, and
-#: the names the paper gives them.
-RULE_LABELS: dict[str, str] = {
-    "r-weighted": "R-Weighted",
-    "l-weighted": "L-Weighted",
-    "sum": "Baseline-sum",
-    "avg": "Baseline-avg",
-    "fedavg": "FedAvg",
-    "r-weighted-normalized": "R-Weighted (softmax)",
-    "l-weighted-normalized": "L-Weighted (softmax)",
-}
-BASELINE = "sum"
+from .paper import check_rule, default_threshold, rule_order
+
 #: `rlps train` stops early once the mean reward of its last rounds reaches the
 #: environment's reward_threshold. The tables need every run to use its whole
 #: budget (R̄ is a mean over training, the steps table needs the curve beyond the
@@ -48,41 +38,13 @@ BASELINE = "sum"
 NO_TARGET = ["--target-reward", "inf"]
 NETS = ("small", "medium", "large")
 
-#: The paper's reward thresholds of the steps-to-threshold table (Table
-#: "converge"), by environment family (the gymnasium id without its version).
-PAPER_THRESHOLDS: dict[str, float] = {
-    "LunarLander": 80.0,
-    "CartPole": 400.0,
-    "BipedalWalker": 200.0,
-    "HalfCheetah": 2500.0,
-    "HumanoidStandup": 1.3e5,
-}
-
-
-def rule_label(rule: str) -> str:
-    return RULE_LABELS.get(rule, rule)
-
-
-def rule_order(rule: str) -> tuple[int, str]:
-    names = list(RULE_LABELS)
-    return (names.index(rule), rule) if rule in names else (len(names), rule)
-
 
 def net_order(net: str) -> tuple[int, str]:
     return (NETS.index(net), net) if net in NETS else (len(NETS), net)
 
 
-def env_family(env_id: str) -> str:
-    """``LunarLander-v3`` -> ``LunarLander``."""
-    return re.sub(r"-v\d+$", "", env_id)
-
-
-def default_threshold(env_id: str) -> float | None:
-    return PAPER_THRESHOLDS.get(env_family(env_id))
-
-
-def _safe(text: str) -> str:
-    """A folder name: letters, digits and ``._=-`` only."""
+def safe_name(text: str) -> str:
+    """A folder or file name: letters, digits and ``._=-`` only."""
     return re.sub(r"[^A-Za-z0-9._=-]+", "-", text).strip("-") or "x"
 
 
@@ -95,7 +57,7 @@ def default_label(env_id: str, kwargs: Mapping[str, Any]) -> str:
     for k in sorted(kwargs):
         v = kwargs[k]
         parts.append(k if v is True else f"{k}={json.dumps(v) if not isinstance(v, str) else v}")
-    return _safe("-".join(parts))
+    return safe_name("-".join(parts))
 
 
 @dataclass(frozen=True)
@@ -121,7 +83,7 @@ class EnvSpec:
         object.__setattr__(self, "train_args", tuple(self.train_args))
         if not self.label:
             object.__setattr__(self, "label", default_label(self.id, self.kwargs))
-        elif _safe(self.label) != self.label:
+        elif safe_name(self.label) != self.label:
             raise ValueError(f"environment label {self.label!r} must be a folder name ([A-Za-z0-9._=-])")
         if self.threshold is None:
             object.__setattr__(self, "threshold", default_threshold(self.id))
@@ -250,8 +212,7 @@ class Grid:
             if not (b.rules and b.nets and b.seeds):
                 raise ValueError(f"empty block: {b}")
             for r in b.rules:
-                if not re.fullmatch(r"[a-z0-9][a-z0-9-]*", r):
-                    raise ValueError(f"bad rule name {r!r}")
+                check_rule(r)
             for n in b.nets:
                 if not re.fullmatch(r"[a-z0-9][a-z0-9_-]*", n):
                     raise ValueError(f"bad net name {n!r}")
@@ -406,12 +367,16 @@ def paper_grid() -> Grid:
     in its own units, and only for three environments (Table "converge":
     LunarLander 150+, BipedalWalker 1500+; Fig. A3CIMPALA: CartPole 200 update
     steps), without the number of agents, so they cannot be turned into
-    environment steps. The budgets below are the sample sizes at which PPO is
-    known to reach (or pass) the paper's thresholds (project field notes:
-    CartPole ~490 after 0.1-0.5 M steps, LunarLanderContinuous ~270 after 1 M,
-    BipedalWalker ~290 after 5 M, HalfCheetah 1.4 k-5.8 k after 1 M,
-    HumanoidStandup ~1.1e5 after 8 M). The number of agents is not stated in
-    the paper either; 4 workers (h = 4).
+    environment steps. The budgets below are sample sizes at which a single
+    PPO agent has been reported to reach (or pass) the paper's thresholds,
+    measured as the mean episodic return of the trained agent: CartPole-v1 500
+    after 100 k steps, LunarLanderContinuous 271 after 1 M, BipedalWalker-v3
+    213 after 5 M and HalfCheetah 5.8 k after 1 M (rl-baselines3-zoo's
+    benchmark table: one run each, tuned hyperparameters, deterministic
+    policy). Two budgets rest on figures without a recorded source, not
+    measured with rlps: HalfCheetah about 1.4 k after 1 M with untuned
+    defaults, HumanoidStandup about 1.1e5 after 8 M. The number of agents is
+    not stated in the paper either; 4 workers (h = 4).
     """
     envs = [
         EnvSpec(id="CartPole-v1", max_env_steps=500_000),

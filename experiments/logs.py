@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from .grid import EnvSpec, default_threshold
+from .grid import EnvSpec
+from .paper import default_threshold
 
 REQUIRED = ("round", "env_steps", "reward_mean")
 
@@ -80,9 +81,12 @@ class Experiment:
         return default_threshold(spec.id if spec else env)
 
 
-def read_round_log(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
+def read_round_log(path: Path, name: str | None = None) -> tuple[list[dict[str, Any]], list[str]]:
+    """The valid records of a round log, sorted by round, and what was wrong with the others
+    (``name``: how the problems call the file, by default its path)."""
     recs: list[dict[str, Any]] = []
     problems: list[str] = []
+    name = str(path) if name is None else name
     lines = path.read_text(errors="replace").splitlines()
     for i, line in enumerate(lines):
         if not line.strip():
@@ -91,39 +95,41 @@ def read_round_log(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
             rec = json.loads(line)
         except json.JSONDecodeError:
             if i == len(lines) - 1:
-                problems.append(f"{path}: truncated last line ignored")
+                problems.append(f"{name}: truncated last line ignored")
             else:
-                problems.append(f"{path}:{i + 1}: not JSON, ignored")
+                problems.append(f"{name}:{i + 1}: not JSON, ignored")
             continue
         missing = [k for k in REQUIRED if k not in rec]
         if missing:
-            problems.append(f"{path}:{i + 1}: missing {', '.join(missing)}, ignored")
+            problems.append(f"{name}:{i + 1}: missing {', '.join(missing)}, ignored")
             continue
         if rec["reward_mean"] is None or not np.isfinite(float(rec["reward_mean"])):
-            problems.append(f"{path}:{i + 1}: reward_mean {rec['reward_mean']!r}, round ignored")
+            problems.append(f"{name}:{i + 1}: reward_mean {rec['reward_mean']!r}, round ignored")
             continue
         recs.append(rec)
     recs.sort(key=lambda r: int(r["round"]))
     return recs, problems
 
 
-def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int) -> RunLog:
+def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int, name: str | None = None) -> RunLog:
+    """One run folder; ``name`` is how problems call it (the report gives paths relative to the experiment)."""
     problems: list[str] = []
+    name = str(run_dir) if name is None else name
     recs: list[dict[str, Any]] = []
     rl = run_dir / "rounds.jsonl"
     if rl.exists():
-        recs, problems = read_round_log(rl)
+        recs, problems = read_round_log(rl, f"{name}/rounds.jsonl")
     else:
-        problems.append(f"{run_dir}: no rounds.jsonl")
+        problems.append(f"{name}: no rounds.jsonl")
     settings: dict[str, Any] = {}
     sp = run_dir / "settings.json"
     if sp.exists():
         try:
             settings = json.loads(sp.read_text())
         except json.JSONDecodeError:
-            problems.append(f"{sp}: not JSON")
+            problems.append(f"{name}/settings.json: not JSON")
     if settings.get("aggregator") not in (None, rule):
-        problems.append(f"{run_dir}: settings.json says aggregator {settings.get('aggregator')!r}, folder says {rule!r}")
+        problems.append(f"{name}: settings.json says aggregator {settings.get('aggregator')!r}, folder says {rule!r}")
     done = (run_dir / "done.json").is_file()
     return RunLog(
         env=env,
@@ -163,7 +169,7 @@ def load_experiment(expdir: Path | str) -> Experiment:
             if not d.is_dir() or not m:
                 continue
             net, rule, env = d.parent.name, d.parent.parent.name, d.parent.parent.parent.name
-            run = load_run(d, env, rule, net, int(m.group(1)))
+            run = load_run(d, env, rule, net, int(m.group(1)), d.relative_to(exp).as_posix())
             runs.append(run)
             problems += run.problems
             if env not in envs and run.settings.get("env"):

@@ -21,12 +21,12 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 try:
-    from rlps.experiments import grid as gridmod, runner
+    from rlps.experiments import grid as gridmod, paper, procs, scheduler, store
 
     MODULE = "rlps.experiments"
 except ImportError:  # before pyproject maps rlps.experiments -> experiments/
     sys.path.insert(0, str(REPO))
-    from experiments import grid as gridmod, runner  # type: ignore[no-redef]
+    from experiments import grid as gridmod, paper, procs, scheduler, store  # type: ignore[no-redef]
 
     MODULE = "experiments"
 
@@ -224,11 +224,22 @@ def test_cli_overrides_of_a_preset():
         gridmod.grid_from_args(preset="quick", envs=["Pong-v5"])
 
 
+def test_rule_names_are_the_servers():
+    from rlps.server.rules import RULES
+
+    assert set(paper.RULE_LABELS) <= set(RULES)
+    assert set(gridmod.PAPER_RULES) <= set(RULES)
+    for preset in gridmod.PRESETS.values():
+        assert {r.rule for r in preset().runs()} <= set(RULES)
+    with pytest.raises(ValueError, match="unknown aggregation rule 'l-weigthed'"):
+        gridmod.grid_from_args(envs=["CartPole-v1"], rules="sum,l-weigthed", max_rounds=3)
+
+
 def test_default_parallel():
-    cores = runner.usable_cores()
-    assert runner.default_parallel(1) == cores
-    assert runner.default_parallel(cores) == 1
-    assert runner.default_parallel(10 * cores) == 1
+    cores = scheduler.usable_cores()
+    assert scheduler.default_parallel(1) == cores
+    assert scheduler.default_parallel(cores) == 1
+    assert scheduler.default_parallel(10 * cores) == 1
 
 
 # --------------------------------------------------------------------------- the runner
@@ -359,7 +370,7 @@ def test_dry_run_and_lock(tmp_path, standin):
     assert "6 runs" in res.stdout and res.stdout.count("todo ") == 6
     assert "--aggregator l-weighted --seed 2 --workers 2 --net small --max-rounds 8 --max-env-steps 0 --target-reward inf" in res.stdout
     assert not (exp / "runs").exists()
-    with runner.exclusive_lock(exp):
+    with store.exclusive_lock(exp):
         res = run_cli(base_args(exp, standin))
         assert res.returncode == 2 and "another `rlps experiment`" in res.stderr
 
@@ -384,7 +395,7 @@ def test_estimate_measures_a_short_run(tmp_path, standin):
 
 def _have_rlps_train() -> bool:
     try:
-        return subprocess.run(runner.default_train_cmd() + ["--help"], capture_output=True, timeout=60).returncode == 0
+        return subprocess.run(procs.default_train_cmd() + ["--help"], capture_output=True, timeout=60).returncode == 0
     except (OSError, subprocess.TimeoutExpired):
         return False
 
@@ -408,16 +419,17 @@ def test_tiny_real_grid_and_report(tmp_path):
     assert report.run(p.parse_args([str(exp), "--out", str(out), "--reps", "100"])) == 0
     md = (out / "REPORT.md").read_text()
     assert "| Baseline-sum |" in md and "| L-Weighted |" in md and "| 2/2 |" in md
+    assert str(tmp_path) not in md and str(tmp_path.resolve()) not in md  # no path of this machine
     assert (out / "curves_CartPole-v1_small.png").exists()
 
 
 def test_done_marker_reasons(tmp_path):
     rd = tmp_path / "r"
     rd.mkdir()
-    assert runner.done_state(rd) == (False, "no done.json")
+    assert store.done_state(rd) == (False, "no done.json")
     (rd / "done.json").write_text("{trunc")
-    assert not runner.is_done(rd)
+    assert not store.is_done(rd)
     for reason, ok in (("round budget 4 used", True), ("env-step budget 100 used", True), ("interrupted", False),
                        ("every worker exited (see worker-*.log)", False)):
         (rd / "done.json").write_text(json.dumps({"reason": reason}))
-        assert runner.is_done(rd) is ok, reason
+        assert store.is_done(rd) is ok, reason

@@ -13,10 +13,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 try:
-    from rlps.experiments import grid as gridmod, logs, report, runner, stats
+    from rlps.experiments import grid as gridmod, logs, markdown, paper, report, stats, store
 except ImportError:  # before pyproject maps rlps.experiments -> experiments/
     sys.path.insert(0, str(REPO))
-    from experiments import grid as gridmod, logs, report, runner, stats  # type: ignore[no-redef]
+    from experiments import grid as gridmod, logs, markdown, paper, report, stats, store  # type: ignore[no-redef]
 
 
 # --------------------------------------------------------------------------- R̄ and R̄_end
@@ -295,7 +295,7 @@ def synthetic_experiment(root: Path) -> Path:
     )
     runs = g.runs()
     exp.mkdir(parents=True)
-    runner._save_experiment(exp, None, g, runs, ["rlps", "train"])
+    store.save_experiment(exp, None, g, runs, ["rlps", "train"])
     t = np.arange(100, dtype=float)
     tl = np.arange(60, dtype=float)
     for r in runs:
@@ -420,3 +420,36 @@ def test_report_marks_missing_cells_and_invents_nothing(tmp_path):
     assert "22 run(s) of the grid have no finished round log" in md
     pngs = {p.name for p in out.glob("*.png")}
     assert pngs == {"curves_CartPole-v1_small.png"}  # nothing drawn for cells without runs
+
+
+def test_report_names_no_absolute_path_of_the_machine(tmp_path):
+    """A committed report must not carry the build machine's folders: the experiment
+    folder is written relative to the report, and so are the log problems."""
+    exp = synthetic_experiment(tmp_path)
+    log = exp / "runs/CartPole-v1/l-weighted/small/seed1/rounds.jsonl"
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join(lines[:3] + ["{not json"] + lines[3:]) + "\n")  # a problem the report lists
+    out = tmp_path / "docs" / "results"
+    md = report.Report(logs.load_experiment(exp), report.Options(out, reps=50, figures=False)).write().read_text()
+    assert "Experiment folder: `../../exp` (relative to this report's folder)." in md
+    assert "- runs/CartPole-v1/l-weighted/small/seed1/rounds.jsonl:4: not JSON, ignored" in md
+    for absolute in {str(tmp_path), str(tmp_path.resolve()), str(Path.home()), "/tmp/"}:
+        assert absolute not in md, absolute
+
+
+def test_folder_text_relative_to_the_repository(tmp_path):
+    repo = tmp_path / "repo"
+    (repo / ".git").mkdir(parents=True)
+    out = repo / "docs" / "results"
+    assert markdown.folder_text(repo / "exp" / "quick", out) == "`exp/quick` (relative to the repository root)"
+    assert markdown.folder_text(tmp_path / "elsewhere" / "exp-quick2", out) == (
+        "`exp-quick2` (outside the repository; only its name is given)")
+    assert markdown.folder_text(tmp_path / "a" / "exp", tmp_path / "b") == "`../a/exp` (relative to this report's folder)"
+
+
+def test_threshold_prose_reads_the_papers_thresholds(monkeypatch):
+    text = " ".join(markdown.definitions(0.1, 100))
+    assert "Thresholds are the paper's (LunarLander 80, CartPole 400, BipedalWalker 200, HalfCheetah 2500, HumanoidStandup 1.3e5)." in text
+    monkeypatch.setitem(paper.PAPER_THRESHOLDS, "CartPole", 450.0)
+    assert "CartPole 450," in " ".join(markdown.definitions(0.1, 100))
+    assert gridmod.EnvSpec(id="CartPole-v1", max_rounds=1).threshold == 450.0  # the grid reads the same table
