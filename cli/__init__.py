@@ -1,7 +1,15 @@
 """The `rlps` command: one entry point, a subcommand per role.
 
 Subcommands import their modules lazily so that `rlps health` (the container
-health check) starts in a fraction of a second.
+health check) starts in a fraction of a second. A subcommand module has
+`add_arguments(parser)` and `run(args)`, and optionally `prepare(parser, argv)`
+(defaults from a --config file) and `check(args)` (validation before anything
+starts; a ValueError there is a usage error).
+
+Errors are mapped here, once: a usage error (bad flag, value, file or
+environment id) prints one line `rlps <cmd>: error: ...` and exits 2; a runtime
+failure (server unreachable, port in use) prints one line and exits 1;
+`--debug` (before or after the subcommand) prints the traceback instead.
 """
 
 from __future__ import annotations
@@ -9,6 +17,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import traceback
+from typing import Any, NoReturn
+
+from rlps.cli.flags import CommandError, UsageError, one_line
 
 #: subcommand -> (module with add_arguments/run, help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -18,28 +30,96 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("rlps.experiments.runner", "run a grid of training runs (environments x rules x seeds)"),
     "report": ("rlps.experiments.report", "tables and figures from an experiment's logs"),
     "health": ("rlps.cli.health", "check a server's grpc.health.v1 status (exit 0 when SERVING)"),
-    "status": ("rlps.cli.health", "print a server's GetStatus as JSON"),
+    "status": ("rlps.cli.status", "print a server's GetStatus as JSON, or --watch it live"),
 }
 
+USAGE, FAILURE = 2, 1
+_DEBUG_HELP = "show the full traceback of an error"
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(prog="rlps", description="rlps: a parameter server for distributed RL")
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors become UsageError (one line, exit 2) instead of
+    usage text and SystemExit."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+def _unreachable(e: Exception) -> bool:
+    import grpc
+
+    return getattr(e, "code", None) in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
+
+def classify(e: BaseException, args: argparse.Namespace | None) -> tuple[int, str] | None:
+    """(exit status, message) for the errors `rlps` reports on one line; None: a bug (traceback)."""
+    if isinstance(e, UsageError):
+        return USAGE, str(e)
+    if isinstance(e, CommandError):
+        return FAILURE, str(e)
+    client = sys.modules.get("rlps.client")  # imported by whoever raised it; not imported here
+    if client is not None and isinstance(e, client.RlpsClientError):
+        if _unreachable(e):
+            where = getattr(args, "server", None) or getattr(e, "target", None)
+            at = f" at {where}" if where else ""
+            return FAILURE, (f"cannot reach the server{at} ({e.code.name}: {e.details}); is it running? "
+                             f"check the address (--server or RLPS_SERVER)")
+        return FAILURE, f"the server refused the call ({e.code.name}: {e.details})"
+    return None
+
+
+def _build(argv: list[str], name: str | None) -> tuple[argparse.ArgumentParser, Any]:
+    parser = Parser(prog="rlps", description="rlps: a parameter server for distributed RL")
+    parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    name = argv[0] if argv and argv[0] in COMMANDS else None
-    if name:
-        mod = importlib.import_module(COMMANDS[name][0])
-        if hasattr(mod, "run_argv"):  # the subcommand parses its own arguments (e.g. --config files)
-            return int(mod.run_argv(argv[1:]) or 0)
+    mod = None
     for cmd, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(cmd, help=help_text, description=help_text,
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
         if cmd == name:  # only the chosen subcommand's module is imported
+            p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=_DEBUG_HELP)
             mod = importlib.import_module(module)
-            (getattr(mod, "add_status_arguments") if cmd == "status" else mod.add_arguments)(p)
+            mod.add_arguments(p)
+            if hasattr(mod, "prepare"):
+                mod.prepare(p, argv[argv.index(cmd) + 1:])
+    return parser, mod
+
+
+def dispatch(argv: list[str], name: str | None, holder: dict[str, Any]) -> int:
+    parser, mod = _build(argv, name)
     args = parser.parse_args(argv)
-    mod = importlib.import_module(COMMANDS[args.command][0])
-    return int((mod.run_status if args.command == "status" else mod.run)(args) or 0)
+    holder["args"] = args
+    if mod is None:
+        parser.error(f"unknown command {args.command!r}")
+    if hasattr(mod, "check"):
+        try:
+            mod.check(args)
+        except ValueError as e:  # e.g. Settings.__post_init__: "--workers must be at least 1"
+            raise UsageError(str(e)) from e
+    return int(mod.run(args) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    head = argv[:argv.index("--")] if "--" in argv else argv
+    debug = "--debug" in head
+    name = next((a for a in head if not a.startswith("-")), None)
+    name = name if name in COMMANDS else None
+    prog = f"rlps {name}" if name else "rlps"
+    holder: dict[str, Any] = {}
+    try:
+        return dispatch(argv, name, holder)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as e:  # noqa: BLE001 - mapped or re-raised below
+        mapped = classify(e, holder.get("args"))
+        if mapped is None:
+            raise
+        status, message = mapped
+        if debug:
+            traceback.print_exc()
+        print(f"{prog}: error: {one_line(message)}", file=sys.stderr)
+        return status
 
 
 if __name__ == "__main__":

@@ -1,13 +1,32 @@
-"""Flag defaults from the environment, and config files, for every subcommand."""
+"""Every flag of `rlps server`, `rlps worker`, `rlps train` and `rlps status`, defined once.
+
+A flag is a `Flag` (name, default, help, value type); flags come in `Group`s
+(server transport, barrier and aggregation, checkpoints and logs, worker
+connection, worker training, run, status) and each subcommand adds the groups it
+needs. Every flag's default can come from the environment variable
+RLPS_<DEST> (containers and manifests configure rlps that way); `rlps train
+--config FILE` values sit between those defaults and the command line.
+
+Nothing here imports gymnasium, torch or matplotlib at import time: the server
+image has no gymnasium, and `rlps health` must start fast. The worker training
+group reads its defaults from `PPOConfig`, so it is built on first use.
+"""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import functools
 import json
 import os
+from collections.abc import Callable, Container, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
 
 
 class UsageError(Exception):
@@ -15,8 +34,16 @@ class UsageError(Exception):
     and exits with status 2 (tracebacks only with --debug)."""
 
 
+class CommandError(Exception):
+    """A failure at run time that is not a bug (a port in use, a run folder that cannot be
+    written): `rlps` prints the message on one line and exits with status 1."""
+
+
 def env_default(dest: str, default: T) -> T | str:
     """The default of a flag: RLPS_<DEST> from the environment when set, else `default`.
+
+    For flags defined outside this module; the `Flag`s below read the environment
+    themselves (and check the value, naming the variable when it is bad).
 
     Containers and manifests configure rlps through environment variables; argparse
     converts the string with the flag's type as it does for command-line values.
@@ -26,8 +53,364 @@ def env_default(dest: str, default: T) -> T | str:
     if value is None or value == "":  # compose's ${VAR:-} passes empty strings for unset values
         return default
     if isinstance(default, bool):
-        return value.strip().lower() in ("1", "true", "yes", "on")
+        return value.strip().lower() in _TRUE
     return value
+
+
+# --------------------------------------------------------------------------- value types
+# argparse shows an ArgumentTypeError's message as "argument --x: <message>".
+
+
+def _number(kind: type, text: str) -> Any:
+    try:
+        return kind(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                         f"got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    value = _number(int, text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def nonneg_int(text: str) -> int:
+    value = _number(int, text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = _number(float, text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {value:g}")
+    return value
+
+
+def nonneg_float(text: str) -> float:
+    value = _number(float, text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value:g}")
+    return value
+
+
+def port(text: str) -> int:
+    value = _number(int, text)
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535, got {value}")
+    return value
+
+
+NO_TARGET = "none"
+
+
+def target_reward(text: str) -> float | str:
+    """A reward, or 'none' (also 'off', 'inf') for no early stop."""
+    if str(text).strip().lower() in ("none", "off", "inf", "+inf", "infinity"):
+        return NO_TARGET
+    return _number(float, text)
+
+
+# --------------------------------------------------------------------------- flags and groups
+
+_UNSET: Any = object()
+
+
+@dataclasses.dataclass(frozen=True)
+class Flag:
+    """One command-line flag. `type` None: taken from the default (bool gives --x/--no-x).
+    `choices` may be a function, called when the flag is added (it may import heavy modules).
+    `env` names the environment variable when RLPS_<DEST> would clash with another flag.
+    `off_switch` adds --no-<name>, which sets the value to '' (off)."""
+
+    flag: str
+    default: Any
+    help: str
+    type: Callable[[str], Any] | None = None
+    choices: Sequence[Any] | Callable[[], Sequence[Any]] | None = None
+    env: str | None = None
+    metavar: str | None = None
+    off_switch: bool = False
+
+    @property
+    def dest(self) -> str:
+        return self.flag.lstrip("-").replace("-", "_")
+
+    @property
+    def env_var(self) -> str:
+        return self.env or "RLPS_" + self.dest.upper()
+
+    @property
+    def is_bool(self) -> bool:
+        return self.type is None and isinstance(self.default, bool)
+
+    def kind(self) -> Callable[[str], Any]:
+        if self.type is not None:
+            return self.type
+        if self.default is None:
+            return str
+        base = type(self.default)
+        return functools.partial(_number, base) if base in (int, float) else base
+
+    def resolved_choices(self) -> list[Any] | None:
+        c = self.choices() if callable(self.choices) else self.choices
+        return None if c is None else list(c)
+
+    def convert(self, value: Any, where: str) -> Any:
+        """`value` (an environment string or a config-file value) as this flag's type;
+        UsageError naming `where` when it does not fit."""
+        if value is None:
+            return None
+        if self.is_bool:
+            if isinstance(value, bool):
+                return value
+            s = str(value).strip().lower()
+            if s in _TRUE or s in _FALSE:
+                return s in _TRUE
+            raise UsageError(f"{where}: {self.flag} takes true or false, got {value!r}")
+        if isinstance(value, (dict, list)):
+            value = json.dumps(value, sort_keys=True)  # e.g. env-kwargs as a TOML table
+        try:
+            out = self.kind()(str(value))
+        except (argparse.ArgumentTypeError, ValueError, TypeError) as e:
+            raise UsageError(f"{where}: {self.flag} {e}") from None
+        choices = self.resolved_choices()
+        if choices is not None and out not in choices:
+            raise UsageError(f"{where}: {self.flag} must be one of {', '.join(map(str, choices))}, got {out!r}")
+        return out
+
+    def add(self, parser: Any, default: Any = _UNSET) -> None:
+        """Add to `parser` (or an argument group); RLPS_<DEST> from the environment wins over
+        `default` (which defaults to this flag's own)."""
+        default = self.default if default is _UNSET else default
+        text = os.environ.get(self.env_var)
+        if text not in (None, ""):  # compose's ${VAR:-} passes empty strings for unset values
+            default = self.convert(text, f"{self.env_var}={text!r}")
+        kw: dict[str, Any] = {"dest": self.dest, "default": default, "help": f"{self.help} [env {self.env_var}]"}
+        if self.is_bool:
+            parser.add_argument(self.flag, action=argparse.BooleanOptionalAction, **kw)
+            return
+        kw.update(type=self.kind(), choices=self.resolved_choices(), metavar=self.metavar)
+        parser.add_argument(self.flag, **kw)
+        if self.off_switch:
+            parser.add_argument("--no-" + self.flag[2:], dest=self.dest, action="store_const", const="",
+                                default=argparse.SUPPRESS, help=f"turn {self.flag} off (same as {self.flag} '')")
+
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """Flags that belong together; a subcommand adds whole groups (or a part, `only`)."""
+
+    title: str
+    flags: tuple[Flag, ...]
+
+    def only(self, *names: str) -> "Group":
+        missing = set(names) - {f.flag for f in self.flags}
+        assert not missing, f"not in {self.title}: {missing}"
+        return Group(self.title, tuple(f for f in self.flags if f.flag in names))
+
+    def add(self, parser: argparse.ArgumentParser, overrides: Mapping[str, Any] | None = None,
+            exclude: Container[str] = ()) -> None:
+        """Add the flags to `parser` under this group's title. `overrides`: dest -> the
+        subcommand's own default; `exclude`: flags (or dests) to leave out."""
+        overrides = overrides or {}
+        g = parser.add_argument_group(self.title)
+        for f in self.flags:
+            if f.flag not in exclude and f.dest not in exclude:
+                f.add(g, overrides.get(f.dest, _UNSET))
+
+
+def by_dest(groups: Iterable[Group]) -> dict[str, Flag]:
+    return {f.dest: f for g in groups for f in g.flags}
+
+
+def _rules() -> list[str]:
+    from rlps.server.rules import RULES
+
+    return sorted(RULES)
+
+
+def _optimizers() -> list[str]:
+    from rlps.server.model import OPTIMIZERS
+
+    return list(OPTIMIZERS)
+
+
+def _nets() -> list[str]:
+    from rlps.worker.nets import NET_SIZES
+
+    return sorted(NET_SIZES)
+
+
+# Flags that several groups share (one definition, the same meaning everywhere).
+TOKEN = Flag("--token", None, "bearer token: the server requires it on every call, clients send it")
+SERVER_ADDR = Flag("--server", "localhost:50051", "address HOST:PORT of the rlps server", metavar="HOST:PORT")
+
+SERVER_TRANSPORT = Group("server transport", (
+    Flag("--host", "0.0.0.0", "address to bind"),
+    Flag("--port", 50051, "gRPC port (0: any free port)", type=port),
+    Flag("--metrics-port", 9100, "Prometheus /metrics port (0: off)", type=port),
+    Flag("--tls-cert", None, "server certificate (PEM): enables TLS", metavar="PEM"),
+    Flag("--tls-key", None, "server private key (PEM)", metavar="PEM"),
+    Flag("--tls-client-ca", None, "CA (PEM) that client certificates must chain to: enables mutual TLS",
+         metavar="PEM"),
+    TOKEN,
+))
+
+BARRIER = Group("barrier and aggregation", (
+    Flag("--workers", 4, "barrier size: workers expected in each round (the first round waits for all of them)",
+         type=positive_int),
+    Flag("--min-workers", 1, "fewest pushes that close a round once --barrier-timeout has passed",
+         type=positive_int),
+    Flag("--barrier-timeout", 60.0, "seconds after a round's first push before stragglers are dropped",
+         type=positive_float),
+    Flag("--aggregator", "l-weighted", "aggregation rule", choices=_rules),
+    Flag("--h", None, "the paper's h in w_i = ... + 1/h (default: --workers)", type=positive_float),
+    Flag("--optimizer", "adam", "server optimizer", choices=_optimizers),
+    Flag("--lr", 5e-3, "server optimizer learning rate (5e-3: tuned for CartPole with K=10 full-batch epochs)",
+         type=positive_float),
+    Flag("--seed", 0, "run seed, handed to every worker", type=nonneg_int),
+    Flag("--header-timeout", 30.0, "seconds a push stream may take to send its header", type=positive_float),
+    Flag("--shm", True, "offer same-host shared memory to workers whose Join probe finds this server's "
+                        "/dev/shm (falls back to the byte stream by itself)"),
+    Flag("--staging-mb", 64.0, "memory for pushes streaming in at once (at least two of them); the rest wait "
+                               "in HTTP/2 flow control", type=positive_float),
+))
+
+CHECKPOINTS = Group("checkpoints and logs", (
+    Flag("--checkpoint-dir", None, "folder for checkpoints (safetensors); off when unset", metavar="DIR"),
+    Flag("--checkpoint-interval", 10, "write a checkpoint every N rounds (and at shutdown)", type=positive_int),
+    Flag("--resume", False, "start from the latest checkpoint in --checkpoint-dir, if any"),
+    Flag("--round-log", None, "append per-round JSON lines here", metavar="FILE"),
+    Flag("--tensorboard", None, "write TensorBoard event files (scalars per round) to this folder ('': off)",
+         metavar="DIR", off_switch=True),
+))
+
+WORKER_CLIENT = Group("worker connection", (
+    SERVER_ADDR,
+    Flag("--name", "", "stable worker name; restarting under the same name resumes the same worker id, index "
+                       "and seeds. '{hostname}' and '{pid}' are expanded. Empty: the server assigns a fresh one"),
+    Flag("--seed", None, "run seed (network init from it, env/sampling from it and the worker index); "
+                         "default: the server's seed", type=nonneg_int),
+    Flag("--metrics-port", 0, "serve the worker's Prometheus metrics on this port (0: off)", type=port),
+    TOKEN,
+    Flag("--tls-ca", None, "PEM file of the CA that signed the server's certificate (enables TLS)", metavar="PEM"),
+    Flag("--tls-client-cert", None, "PEM certificate chain of this worker (mTLS)", metavar="PEM"),
+    Flag("--tls-client-key", None, "PEM private key of this worker (mTLS)", metavar="PEM"),
+    Flag("--max-rounds", 0, "stop after this many accepted pushes (0: run until stopped)", type=nonneg_int),
+    Flag("--connect-timeout", 10.0, "seconds to wait for the server at start before giving up with exit 1 "
+                                    "(0: no check; after the first join the client retries by itself)",
+         type=nonneg_float),
+    Flag("--timeout", 30.0, "deadline in seconds of short calls (join, leave)", type=positive_float),
+    Flag("--pull-timeout", 600.0, "deadline in seconds of one pull (waits for the barrier)", type=positive_float),
+    Flag("--push-timeout", 600.0, "deadline in seconds of one push", type=positive_float),
+    Flag("--quiet", False, "print only the start line"),
+))
+
+#: PPOConfig field -> (flag, help, type). ``lr`` is --local-lr so that it never clashes
+#: with the server's --lr in ``rlps train``.
+PPO_FLAGS: dict[str, tuple[str, str, Callable[[str], Any] | None]] = {
+    "epochs": ("--epochs", "K: PPO epochs per rollout; each epoch is one server round per minibatch", positive_int),
+    "minibatches": ("--minibatches", "M: split each rollout into M minibatches, one push (server round) each",
+                    positive_int),
+    "min_episodes": ("--min-episodes", "rollout rule: at least this many finished episodes ...", nonneg_int),
+    "min_steps": ("--min-steps", "... and at least this many env steps (the paper: whichever happens last)",
+                  positive_int),
+    "gamma": ("--gamma", "discount factor", nonneg_float),
+    "gae_lambda": ("--gae-lambda", "GAE lambda", nonneg_float),
+    "clip_coef": ("--clip-coef", "PPO surrogate clipping range", positive_float),
+    "vf_coef": ("--vf-coef", "value loss coefficient (value loss = 0.5 * MSE)", nonneg_float),
+    "ent_coef": ("--ent-coef", "entropy bonus coefficient", None),
+    "max_grad_norm": ("--max-grad-norm", "global gradient-norm clip applied before pushing", positive_float),
+    "norm_adv": ("--norm-adv", "normalise advantages per minibatch", None),
+    "reward_scale": ("--reward-scale", "multiply rewards by this for GAE/value targets (the pushed reward stays raw)",
+                     None),
+    "lr": ("--local-lr", "learning rate of the worker's local Adam (FedAvg only; otherwise the server's --lr applies)",
+           positive_float),
+    "adam_eps": ("--adam-eps", "epsilon of the local Adam (FedAvg)", positive_float),
+}
+
+
+@functools.lru_cache(maxsize=1)
+def worker_training() -> Group:
+    """Environment, network and PPO flags: what every worker of a run must agree on, so
+    `rlps train` hands exactly these to its workers. Built on first use: the defaults come
+    from `PPOConfig` (which imports torch and gymnasium)."""
+    from rlps.worker.ppo import PPOConfig
+
+    defaults = PPOConfig()
+    ppo = tuple(Flag(flag, getattr(defaults, f.name), help_, type=kind)
+                for f in dataclasses.fields(PPOConfig) for flag, help_, kind in [PPO_FLAGS[f.name]])
+    return Group("worker training", (
+        Flag("--env", "CartPole-v1", "gymnasium environment id"),
+        Flag("--env-kwargs", "{}", 'JSON object of keyword arguments for gymnasium.make, e.g. \'{"continuous": true}\'',
+             metavar="JSON"),
+        Flag("--net", "small", "network size: small (~9k params), medium (~45k), large (~750k)", choices=_nets),
+        Flag("--obs-norm", "auto", "observation normalisation with statistics shared through the server: "
+                                   "auto (on for MuJoCo envs), on, off. All workers of a run must agree",
+             choices=["auto", "on", "off"]),
+        *ppo,
+        Flag("--torch-threads", 1, "torch intra-op threads (1 is best when several workers share a machine)",
+             type=positive_int),
+    ))
+
+
+RUN = Group("run", (
+    Flag("--config", None, "TOML, YAML or JSON file of flag values (keys as flag names, - or _); flags given on "
+                           "the command line win", metavar="FILE"),
+    Flag("--name", None, "run name (default <env>-<aggregator>-seed<seed>-<time>)", env="RLPS_RUN_NAME"),
+    Flag("--run-dir", None, "run folder (default runs/<name>)", metavar="DIR"),
+    Flag("--target-reward", None, "stop when the mean reward over --target-window rounds reaches this "
+                                  "(default: the environment's reward_threshold; 'none' never stops early)",
+         type=target_reward),
+    Flag("--target-window", 5, "rollouts averaged for the stop rule (rounds that carry new env steps; the K epochs "
+                               "of one rollout repeat its reward)", type=positive_int),
+    Flag("--max-rounds", 2000, "round budget (0: none); with an env-step budget, set it to 0 so it does not cut "
+                               "first", type=nonneg_int),
+    Flag("--max-env-steps", 0, "environment-step budget over all workers (0: none)", type=nonneg_int),
+    Flag("--max-seconds", 0.0, "wall-clock budget (0: none)", type=nonneg_float),
+    Flag("--progress", True, "live progress view in the terminal"),
+))
+
+#: `rlps train --tensorboard` default: the folder tb/ inside the run folder.
+TB_IN_RUN_DIR = "<run-dir>/tb"
+
+#: `rlps train` runs a throw-away local cluster: its server listens on any free port with no
+#: metrics endpoint, checkpoints less often, and writes TensorBoard files into the run folder.
+#: These are its only defaults that differ from `rlps server`'s (RLPS_<DEST> still wins).
+TRAIN_DEFAULTS: dict[str, Any] = {
+    "port": 0,
+    "metrics_port": 0,
+    "checkpoint_interval": 50,
+    "tensorboard": TB_IN_RUN_DIR,
+}
+
+#: The groups of `rlps train`, in help order; its server's host, TLS, token, checkpoint folder
+#: and round log are fixed by the run folder and loopback.
+TRAIN_SERVER = (SERVER_TRANSPORT.only("--port", "--metrics-port"), BARRIER,
+                CHECKPOINTS.only("--checkpoint-interval", "--tensorboard"))
+
+STATUS = Group("status", (
+    SERVER_ADDR,
+    TOKEN,
+    Flag("--timeout", 5.0, "deadline in seconds of one GetStatus call", type=positive_float,
+         env="RLPS_STATUS_TIMEOUT"),
+    Flag("--watch", False, "live view of the server (rounds, workers, weights, rewards) instead of JSON"),
+    Flag("--interval", 1.0, "seconds between two polls of --watch", type=positive_float),
+    Flag("--once", False, "with --watch: render one frame and exit (scripts, tests)"),
+))
+
+HEALTH = Group("health", (
+    Flag("--addr", "localhost:50051", "server HOST:PORT", env="RLPS_HEALTH_ADDR", metavar="HOST:PORT"),
+    Flag("--service", "", "service name to check ('' = the whole server)", env="RLPS_HEALTH_SERVICE"),
+    Flag("--timeout", 3.0, "deadline in seconds", type=positive_float, env="RLPS_HEALTH_TIMEOUT"),
+))
+
+
+# --------------------------------------------------------------------------- config files
 
 
 def load_mapping(path: str | os.PathLike, what: str = "settings") -> dict[str, Any]:
@@ -39,23 +422,40 @@ def load_mapping(path: str | os.PathLike, what: str = "settings") -> dict[str, A
     except OSError as e:
         raise ValueError(f"{p}: cannot read the {what} file ({e.strerror})") from None
     suffix = p.suffix.lower()
+    if suffix not in (".toml", ".yaml", ".yml", ".json"):
+        raise ValueError(f"{p}: {what} files are .toml, .yaml/.yml or .json")
     try:
         if suffix == ".toml":
             import tomllib
 
             data = tomllib.loads(text)
-        elif suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
         elif suffix == ".json":
             data = json.loads(text)
         else:
-            raise ValueError(f"{p}: {what} files are .toml, .yaml/.yml or .json")
-    except ValueError:
-        raise
+            import yaml
+
+            data = yaml.safe_load(text)
     except Exception as e:  # tomllib/yaml/json errors carry the line and column
         raise ValueError(f"{p}: not valid {suffix[1:].upper()}: {e}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{p}: expected a mapping of names to values")
     return data
+
+
+def config_defaults(path: str, flags: Mapping[str, Flag], what: str = "config") -> dict[str, Any]:
+    """The values of a --config file as parser defaults (dest -> value, converted with each
+    flag's type). UsageError for an unreadable or invalid file and for unknown keys."""
+    try:
+        data = load_mapping(path, what)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    values = {str(k).replace("-", "_"): (k, v) for k, v in data.items()}
+    unknown = sorted(str(k) for d, (k, _) in values.items() if d not in flags or d == "config")
+    if unknown:
+        raise UsageError(f"{path}: unknown settings {', '.join(unknown)} (keys are flag names, e.g. max-rounds)")
+    return {d: flags[d].convert(v, f"{path}: {k}") for d, (k, v) in values.items()}
+
+
+def one_line(text: str) -> str:
+    """Messages from parsers (YAML, gymnasium, gRPC) can span lines; errors print one."""
+    return " ".join(str(text).split())

@@ -11,6 +11,7 @@ are ordinary `rlps worker` processes, exactly as in a cluster. The run folder
     final.safetensors  the last weights, optimizer state and settings
     reward_curve.png   mean reward per round against environment steps
     done.json          why and when the run stopped (written last)
+    tb/                TensorBoard event files (--tensorboard; '' or --no-tensorboard: none)
     worker-<i>.log     each worker's output
 
 Stop rule: the mean of `reward_mean` over the last `--target-window` rollouts
@@ -32,18 +33,14 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
-from rlps.cli.flags import env_default, load_mapping
+from rlps.cli import flags
+from rlps.cli.flags import NO_TARGET, CommandError
 from rlps.cli.procs import stop_processes
 from rlps.server import checkpoint
 from rlps.server.app import ServerConfig, ServerHandle
-from rlps.server.cli import add_barrier_arguments, settings_from
+from rlps.server.cli import settings_from
 from rlps.server.core import RoundRecord
-
-#: Worker flags that `rlps train` sets itself.
-_WORKER_EXCLUDE = {"--server", "--name", "--seed", "--metrics-port", "--token", "--tls-ca", "--tls-client-cert",
-                   "--tls-client-key", "--max-rounds", "--quiet", "--timeout", "--pull-timeout", "--push-timeout"}
 
 
 def _worker_cli():
@@ -52,87 +49,43 @@ def _worker_cli():
     return worker_cli
 
 
+def groups() -> tuple[flags.Group, ...]:
+    """The flag groups of `rlps train`: the run, its server's (with TRAIN_DEFAULTS), and the
+    worker training flags it hands to every worker."""
+    return (flags.RUN, *flags.TRAIN_SERVER, flags.worker_training())
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("run")
-    g.add_argument("--config", default=None,
-                   help="TOML, YAML or JSON file of flag values (keys as flag names, - or _); flags given on "
-                        "the command line win")
-    g.add_argument("--name", default=env_default("run_name", None),
-                   help="run name (default <env>-<aggregator>-seed<seed>-<time>)")
-    g.add_argument("--run-dir", default=env_default("run_dir", None), help="run folder (default runs/<name>)")
-    g.add_argument("--target-reward", type=_target, default=env_default("target_reward", None),
-                   help="stop when the mean reward over --target-window rounds reaches this "
-                        "(default: the environment's reward_threshold; 'none' never stops early)")
-    g.add_argument("--target-window", type=int, default=env_default("target_window", 5),
-                   help="rollouts averaged for the stop rule (rounds that carry new env steps; the K epochs of "
-                        "one rollout repeat its reward)")
-    g.add_argument("--max-rounds", type=int, default=env_default("max_rounds", 2000),
-                   help="round budget (0: none); with an env-step budget, set it to 0 so it does not cut first")
-    g.add_argument("--max-env-steps", type=int, default=env_default("max_env_steps", 0),
-                   help="environment-step budget over all workers (0: none)")
-    g.add_argument("--max-seconds", type=float, default=env_default("max_seconds", 0.0),
-                   help="wall-clock budget (0: none)")
-    g.add_argument("--progress", action=argparse.BooleanOptionalAction, default=env_default("progress", True),
-                   help="live progress view in the terminal")
-    g.add_argument("--port", type=int, default=env_default("port", 0), help="server gRPC port (0: any free port)")
-    g.add_argument("--metrics-port", type=int, default=env_default("metrics_port", 0),
-                   help="server Prometheus port (0: off)")
-    g.add_argument("--checkpoint-interval", type=int, default=env_default("checkpoint_interval", 50),
-                   help="server checkpoint every N rounds")
-    add_barrier_arguments(p)
-    _worker_cli().add_arguments(p.add_argument_group("worker"), exclude=_WORKER_EXCLUDE)
+    for g in groups():
+        g.add(p, overrides=flags.TRAIN_DEFAULTS)
 
 
-_NO_TARGET = "none"
-
-
-def _target(value: str) -> float | str:
-    """A reward, or 'none' (also 'off', 'inf') for no early stop."""
-    if str(value).strip().lower() in ("none", "off", "inf", "+inf", "infinity"):
-        return _NO_TARGET
-    return float(value)
-
-
-def _load_config(path: str) -> dict[str, Any]:
-    try:
-        data = load_mapping(path, "config")
-    except ValueError as e:
-        raise SystemExit(str(e)) from None
-    return {k.replace("-", "_"): v for k, v in data.items()}
-
-
-def parse(argv: list[str]) -> argparse.Namespace:
-    """Parse `rlps train` flags, with --config values as defaults under the command line."""
-    p = argparse.ArgumentParser(prog="rlps train")
-    add_arguments(p)
+def prepare(p: argparse.ArgumentParser, argv: list[str]) -> None:
+    """--config FILE: its values become the defaults under the command line."""
     pre, _ = p.parse_known_args(argv)
     if pre.config:
-        cfg = _load_config(pre.config)
-        known = {a.dest for a in p._actions}
-        unknown = sorted(set(cfg) - known)
-        if unknown:
-            raise SystemExit(f"{pre.config}: unknown settings {', '.join(unknown)}")
-        p.set_defaults(**{k: json.dumps(v) if k == "env_kwargs" and not isinstance(v, str) else v
-                          for k, v in cfg.items()})
-    return p.parse_args(argv)
+        p.set_defaults(**flags.config_defaults(pre.config, flags.by_dest(groups())))
+
+
+def check(args: argparse.Namespace) -> None:
+    """Everything that can be wrong with the flags, before the server or a worker starts."""
+    settings_from(args)
+    worker_cli = _worker_cli()
+    worker_cli.ppo_config_from_args(args)
+    worker_cli.check_env(args.env, worker_cli.parse_env_kwargs(args.env_kwargs))
 
 
 def worker_argv(args: argparse.Namespace) -> list[str]:
-    """The worker flags of this run, as `rlps worker` arguments."""
-    p = argparse.ArgumentParser()
-    _worker_cli().add_arguments(p, exclude=_WORKER_EXCLUDE)
+    """The worker training flags of this run, as `rlps worker` arguments."""
     out: list[str] = []
-    for action in p._actions:
-        if not action.option_strings or action.dest == "help":
-            continue
-        value = getattr(args, action.dest, None)
+    for f in flags.worker_training().flags:
+        value = getattr(args, f.dest, None)
         if value is None:
             continue
-        flag = action.option_strings[0]
-        if isinstance(action, argparse.BooleanOptionalAction):
-            out.append(flag if value else "--no-" + flag[2:])
+        if f.is_bool:
+            out.append(f.flag if value else "--no-" + f.flag[2:])
         else:
-            out += [flag, str(value)]
+            out += [f.flag, str(value)]
     return out
 
 
@@ -151,7 +104,9 @@ class Run:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.name = args.name or f"{args.env}-{args.aggregator}-seed{args.seed}-{stamp}"
         self.dir = Path(args.run_dir or Path("runs") / self.name)
-        if args.target_reward == _NO_TARGET:
+        tb = args.tensorboard  # '' (--no-tensorboard): off
+        self.tensorboard = str(self.dir / "tb") if tb == flags.TB_IN_RUN_DIR else (tb or None)
+        if args.target_reward == NO_TARGET:
             self.target = None
         elif args.target_reward is not None:
             self.target = args.target_reward
@@ -206,12 +161,16 @@ class Run:
         (self.dir / "rounds.jsonl").unlink(missing_ok=True)
         shutil.rmtree(self.dir / "checkpoints", ignore_errors=True)
         settings = {k: v for k, v in vars(a).items() if k != "config"}
-        settings.update(name=self.name, target_reward=self.target)  # None: no early stop
+        # target None: no early stop
+        settings.update(name=self.name, target_reward=self.target, tensorboard=self.tensorboard)
         (self.dir / "settings.json").write_text(json.dumps(settings, indent=2, sort_keys=True))
         cfg = ServerConfig(settings_from(a), host="127.0.0.1", port=a.port, metrics_port=a.metrics_port,
                            checkpoint_dir=str(self.dir / "checkpoints"), checkpoint_interval=a.checkpoint_interval,
-                           round_log=str(self.dir / "rounds.jsonl"))
-        server = ServerHandle(cfg).start()
+                           round_log=str(self.dir / "rounds.jsonl"), tensorboard=self.tensorboard)
+        try:
+            server = ServerHandle(cfg).start()
+        except OSError as e:  # the port is taken, the run folder is not writable, ...
+            raise CommandError(f"the server did not start: {e}") from e
         server.call(lambda: server.core.listeners.append(self.on_round))
         # SIGTERM (a scheduler, `rlps experiment`) stops the run like Ctrl-C: workers leave, results are written.
         main = threading.current_thread() is threading.main_thread()
@@ -321,8 +280,3 @@ def plot_rewards(rounds_path: Path, out: Path, target: float | None, title: str)
 
 def run(args: argparse.Namespace) -> int:
     return Run(args).run()
-
-
-def run_argv(argv: list[str]) -> int:
-    """Entry point of `rlps train ARGS` (parses --config itself)."""
-    return Run(parse(argv)).run()

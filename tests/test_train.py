@@ -27,6 +27,8 @@ def test_run_folder_holds_everything(tmp_path):
     # The config file set these; the command line set epochs.
     assert settings["workers"] == 2 and settings["aggregator"] == "r-weighted" and settings["seed"] == 3
     assert settings["epochs"] == 5 and settings["env"] == "CartPole-v1"
+    assert settings["tensorboard"] == str(run_dir / "tb")  # on by default, inside the run folder
+    assert settings["port"] == 0 and settings["checkpoint_interval"] == 50  # train's own defaults
     rows = [json.loads(line) for line in (run_dir / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == list(range(25)) and rows[-1]["version"] == 25
     for r in rows:
