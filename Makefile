@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TRAIN_ARGS ?=
 
-.PHONY: all venv system-packages train test test-docker test-netns test-deploy proto bench clean
+.PHONY: all venv system-packages train test test-docker test-netns test-deploy proto bench images clean
 
 all: test
 
@@ -17,6 +17,8 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 # torch first, from the pinned CPU wheel, so that nothing resolves a CUDA build.
+# The dev extra pulls in the worker and experiments extras: everything the tests,
+# `rlps train` and the reports use. (A server alone needs only `pip install .`.)
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet torch==2.13.0
 	$(BIN)/pip install --quiet -e '.[dev]'
@@ -50,7 +52,7 @@ test-docker: $(STAMP)
 test-netns: $(STAMP)
 	$(BIN)/python -m pytest -q -m netns tests/test_netns.py
 test-deploy: $(STAMP)
-	$(BIN)/python -m pytest -q tests/test_manifests.py
+	$(BIN)/python -m pytest -q tests/test_manifests.py tests/test_packaging.py
 
 # Regenerate the Python code of the contract (committed; a test checks it is current).
 proto: $(STAMP)
@@ -62,6 +64,11 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_round.py
 	$(BIN)/python bench/bench_server.py
 	$(BIN)/python bench/bench_worker.py
+
+# The two role images (deploy/Dockerfile), with a Docker engine and its registry at hand.
+images:
+	docker build -f deploy/Dockerfile --target server -t rlps-server .
+	docker build -f deploy/Dockerfile --target worker -t rlps-worker .
 
 clean:
 	rm -rf $(VENV) build *.egg-info

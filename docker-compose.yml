@@ -13,21 +13,27 @@
 # size matches (a barrier larger than the workers closes each round only at the
 # barrier timeout).
 
-x-rlps-image: &rlps-image
-  image: ${RLPS_IMAGE:-rlps:latest}
+# One image per role, both built from deploy/Dockerfile (targets `server` and
+# `worker`): the server's carries no simulators. `docker compose build` (or
+# `up --build`) builds both.
+x-rlps-build-args: &rlps-build-args
+  BASE_IMAGE: ${RLPS_BASE_IMAGE:-python:3.11-slim-bookworm}
+  WHEELS: ${RLPS_WHEELS:-}
+
+x-rlps-container: &rlps-container
   init: true                       # forwards SIGTERM, reaps children
   read_only: true                  # as in deploy/k8s: only /tmp and the volumes are writable
   tmpfs: [/tmp]
 
 services:
   parameter-server:
-    <<: *rlps-image
+    <<: *rlps-container
+    image: ${RLPS_SERVER_IMAGE:-rlps-server:latest}
     build:
       context: .
       dockerfile: deploy/Dockerfile
-      args:
-        BASE_IMAGE: ${RLPS_BASE_IMAGE:-python:3.11-slim-bookworm}
-        WHEELS: ${RLPS_WHEELS:-}
+      target: server
+      args: *rlps-build-args
     command:
       - server
       - --checkpoint-dir
@@ -51,6 +57,8 @@ services:
     ports:
       - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${RLPS_GRPC_HOST_PORT:-50051}:50051
       - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${RLPS_METRICS_HOST_PORT:-9100}:9100
+    # The image's deploy/healthcheck.py (grpc.health.v1 Check on the server's port), with a
+    # shorter interval than the image's so that the workers start sooner.
     healthcheck:
       test: ["CMD", "/opt/rlps/bin/python", "/opt/rlps/bin/rlps-healthcheck"]
       interval: 5s
@@ -65,7 +73,13 @@ services:
     shm_size: ${RLPS_SHM_SIZE:-1g}        # room for 2 released versions + 1 push per worker
 
   worker:
-    <<: *rlps-image
+    <<: *rlps-container
+    image: ${RLPS_WORKER_IMAGE:-rlps-worker:latest}
+    build:
+      context: .
+      dockerfile: deploy/Dockerfile
+      target: worker
+      args: *rlps-build-args
     command: ["worker"]
     ipc: "service:parameter-server"   # shares the server's /dev/shm (see above)
     environment:
@@ -82,6 +96,7 @@ services:
         condition: service_healthy
     deploy:
       replicas: ${RLPS_WORKERS:-3}
+    # deploy/healthcheck.py again: for a worker, GET /metrics on RLPS_METRICS_PORT
     healthcheck:
       test: ["CMD", "/opt/rlps/bin/python", "/opt/rlps/bin/rlps-healthcheck"]
       interval: 10s

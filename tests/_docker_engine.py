@@ -7,9 +7,10 @@ and hands out container addresses from RLPS_DOCKER_POOL (default
 10.214.0.0/16), so containers only talk to each other and to this host.
 
 The base image is Debian bookworm from debootstrap (no registry is reachable
-here), and the project's wheels come from a host folder built with pip
-download / pip wheel; both are cached under RLPS_DOCKER_CACHE
-(default /var/cache/rlps-docker) so that reruns are fast.
+here), and the wheels of the images (the core and the worker extra) come from a
+host folder built with pip download / pip wheel; both are cached under
+RLPS_DOCKER_CACHE (default /var/cache/rlps-docker) so that reruns are fast.
+deploy/Dockerfile makes one image per role: SERVER_IMAGE and WORKER_IMAGE.
 
 Run by hand:  python tests/_docker_engine.py start|stop|images
 """
@@ -39,7 +40,9 @@ SOCKET = RUN / "docker.sock"
 PIDFILE = RUN / "dockerd.pid"
 DOCKER_HOST = f"unix://{SOCKET}"
 BASE_IMAGE = "rlps-base:bookworm-minbase"
-PROJECT_IMAGE = "rlps:test"
+SERVER_IMAGE = "rlps-server:test"
+WORKER_IMAGE = "rlps-worker:test"
+ROLE_IMAGES = {"server": SERVER_IMAGE, "worker": WORKER_IMAGE}
 TORCH_WHEEL = Path("/opt/wheels/torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl")
 DEBIAN_MIRROR = os.environ.get("RLPS_DEBIAN_MIRROR", "http://deb.debian.org/debian")
 
@@ -271,18 +274,25 @@ def import_base_image(client) -> str:
 
 # --------------------------------------------------------------------------- wheels
 
-def project_requirements() -> list[str]:
+def project_requirements(extras: tuple[str, ...] = ("worker",)) -> list[str]:
+    """What the images install: the core (server image) and the worker extra (worker image),
+    as deploy/requirements.py prints them for the Dockerfile."""
+    sys.path.insert(0, str(REPO / "deploy"))
+    try:
+        from requirements import requirements
+    finally:
+        sys.path.pop(0)
     meta = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    return list(meta["dependencies"])
+    return requirements(meta, list(extras))
 
 
 def wheel_folder() -> Path:
-    """Every wheel the image needs (not the project itself), for pip --no-index.
+    """Every wheel the images need (not the project itself), for pip --no-index.
 
     torch comes from the CPU wheel on this machine's disk; sdists are turned into
     wheels here, so that the image build needs no compiler and no index.
     """
-    reqs = project_requirements() + ["pip", "setuptools>=69", "wheel"]
+    reqs = project_requirements() + ["pip", "setuptools>=77", "wheel"]  # 77: pyproject.toml's build-system
     key = hashlib.sha256(("\n".join(reqs) + TORCH_WHEEL.name).encode()).hexdigest()[:12]
     folder = CACHE / f"wheels-{key}"
     if (folder / ".complete").exists():
@@ -352,24 +362,38 @@ def _build(client, ctx: Path, tag: str, base: str, target: str | None = None) ->
                 raise RuntimeError("docker build failed: " + chunk["error"] + "\n" + "\n".join(lines[-40:]))
 
 
-def build_project_image(client, tag: str = PROJECT_IMAGE, base: str = BASE_IMAGE) -> str:
-    """Builds deploy/Dockerfile offline: base from debootstrap, pip from wheels/.
+def build_role_images(client, base: str = BASE_IMAGE) -> dict[str, str]:
+    """Builds deploy/Dockerfile's targets worker and server offline: base from debootstrap,
+    pip from wheels/. Returns {role: tag}.
 
-    The build runs with network_mode=none, so it cannot reach any index. The
-    dependency stage is tagged too (TAG-deps), so that pruning the dangling
-    images of earlier builds keeps the layer cache of this one.
+    The builds run with network_mode=none, so they cannot reach any index. The
+    worker-deps stage is tagged too (WORKER_IMAGE-deps; core-deps is its parent), so
+    that pruning the dangling images of earlier builds keeps the layer cache of this one.
     """
     wheels = wheel_folder()
     with tempfile.TemporaryDirectory(prefix="rlps-ctx.") as tmp:
         ctx = Path(tmp) / "context.tar"
         _context_tar(wheels, ctx)
         log(f"build context {ctx.stat().st_size / 1e6:.0f} MB")
-        _build(client, ctx, f"{tag}-deps", base, target="deps")
-        _build(client, ctx, tag, base)
+        _build(client, ctx, f"{WORKER_IMAGE}-deps", base, target="worker-deps")
+        for role, tag in ROLE_IMAGES.items():
+            _build(client, ctx, tag, base, target=role)
     freed = client.images.prune(filters={"dangling": True}).get("SpaceReclaimed", 0)
     if freed:
         log(f"pruned dangling images of earlier builds: {freed / 1e9:.1f} GB")
-    return tag
+    return dict(ROLE_IMAGES)
+
+
+def image_size(tag: str) -> int:
+    """`docker image inspect --format '{{.Size}}'` on this engine: bytes of all the image's layers."""
+    docker = shutil.which("docker")
+    if docker is None:  # the API reports the same number
+        import docker as docker_py
+
+        return int(docker_py.DockerClient(base_url=DOCKER_HOST).images.get(tag).attrs["Size"])
+    r = subprocess.run([docker, "image", "inspect", "--format", "{{.Size}}", tag], capture_output=True, text=True,
+                       env=dict(os.environ, DOCKER_HOST=DOCKER_HOST), timeout=60, check=True)
+    return int(r.stdout.strip())
 
 
 def prometheus_image(client, tag: str = "rlps-test-prometheus:local", base: str = BASE_IMAGE) -> str:
@@ -416,8 +440,9 @@ def main(argv: list[str]) -> int:
     with t.part("base image"):
         import_base_image(client)
     if what == "images":
-        with t.part("project image"):
-            build_project_image(client)
+        with t.part("role images"):
+            for tag in build_role_images(client).values():
+                log(f"{tag}: {image_size(tag) / 1e6:.0f} MB")
         with t.part("prometheus image"):
             prometheus_image(client)
         print(t.summary())

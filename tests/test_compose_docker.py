@@ -6,9 +6,11 @@ Parts, each timed:
                  the debootstrap base rootfs and the wheel folder (cached)
   engine         dockerd with its own roots, --iptables=false --ip-masq=false,
                  stopped by its PID at the end whatever happens
-  images         base image (docker import), project image built OFFLINE
-                 (network none, pip --no-index), a Prometheus image made of
-                 Debian's prometheus binary standing in for prom/prometheus
+  images         base image (docker import), the server and worker images
+                 (deploy/Dockerfile targets) built OFFLINE (network none, pip
+                 --no-index), their sizes (docker image inspect), a Prometheus
+                 image made of Debian's prometheus binary standing in for
+                 prom/prometheus
   up             parameter-server + 3 workers + prometheus from docker-compose.yml
   rounds         GetStatus and /metrics: rounds advance with 3 workers at the barrier
   prometheus     the real deploy/prometheus/prometheus.yml (Docker DNS discovery)
@@ -69,7 +71,8 @@ class Stack:
         self.env.update({
             "DOCKER_HOST": de.DOCKER_HOST,
             "COMPOSE_PROJECT_NAME": PROJECT,
-            "RLPS_IMAGE": de.PROJECT_IMAGE,
+            "RLPS_SERVER_IMAGE": de.SERVER_IMAGE,
+            "RLPS_WORKER_IMAGE": de.WORKER_IMAGE,
             "PROMETHEUS_IMAGE": "rlps-test-prometheus:local",
             "RLPS_PUBLISH_ADDR": "127.0.0.1",
             "RLPS_GRPC_HOST_PORT": str(self.grpc_port),
@@ -79,6 +82,7 @@ class Stack:
             "RLPS_BARRIER_TIMEOUT": str(BARRIER_TIMEOUT),
         })
         self._client = None
+        self.image_sizes = ""
 
     # -- compose
     def compose(self, *args: str, timeout: float = 300) -> str:
@@ -181,29 +185,59 @@ def stack():
             with timer.part("engine: stop dockerd"):
                 engine.stop()
             print("\ntime of each part:\n" + timer.summary())
+            if s is not None and s.image_sizes:
+                print(s.image_sizes)
 
 
-def test_01_images_build_offline(stack):
+# the one image (server and worker) before deploy/Dockerfile had a target per role: rlps:test
+# as the test built it just before the split (pyproject.toml of 11c911a, everything in one image),
+# `docker image inspect --format "{{.Size}}"` on this engine
+SINGLE_IMAGE_BYTES = 1_645_410_890
+# importable in the worker image only
+EXTRAS = ("gymnasium", "mujoco", "Box2D")
+NOT_IN_IMAGES = ("matplotlib", "scipy", "pandas", "rliable", "arch")  # the experiments extra
+
+
+def test_01_images_build_offline(stack, record_testsuite_property):
     with stack.timer.part("images: base image (docker import)"):
         de.import_base_image(stack.client)
-    with stack.timer.part("images: project image, offline build"):
-        de.build_project_image(stack.client)
+    with stack.timer.part("images: server and worker images, offline build"):
+        tags = de.build_role_images(stack.client)
     with stack.timer.part("images: prometheus image (Debian's binary)"):
         de.prometheus_image(stack.client)
-    img = stack.client.images.get(de.PROJECT_IMAGE)
-    cfg = img.attrs["Config"]
-    print(f"rlps image {img.attrs['Size'] / 1e6:.0f} MB, user {cfg['User']}, entrypoint {cfg['Entrypoint']}")
-    assert cfg["Entrypoint"] == ["rlps"]
-    assert cfg["User"].split(":")[0] not in ("", "0", "root")
-    assert cfg["Healthcheck"]["Test"][0] == "CMD"
-    out = stack.client.containers.run(de.PROJECT_IMAGE, ["--help"], remove=True, network_mode="none")
-    assert b"server" in out and b"worker" in out
-    # CPU torch, non-root at run time
-    out = stack.client.containers.run(
-        de.PROJECT_IMAGE, ["-c", "import os, torch; print(os.getuid(), torch.__version__, torch.cuda.is_available())"],
-        entrypoint=["python"], remove=True, network_mode="none").decode()
-    uid, version, cuda = out.split()
-    assert uid != "0" and version.endswith("+cpu") and cuda == "False", out
+    sizes = {role: de.image_size(tag) for role, tag in tags.items()}
+    lines = [f"{tags[r]:<18} {sizes[r] / 1e6:7.0f} MB ({sizes[r] / SINGLE_IMAGE_BYTES:.0%} of the single "
+             f"{SINGLE_IMAGE_BYTES / 1e9:.2f} GB image)" for r in tags]
+    lines.append(f"the worker image adds {(sizes['worker'] - sizes['server']) / 1e6:.0f} MB to the server's layers")
+    stack.image_sizes = "image sizes (docker image inspect --format '{{.Size}}'):\n  " + "\n  ".join(lines)
+    print(stack.image_sizes)
+    for role, size in sizes.items():  # in --junitxml's report
+        record_testsuite_property(f"image_size_{role}_bytes", size)
+    assert sizes["server"] < sizes["worker"] < SINGLE_IMAGE_BYTES
+    layers = {r: stack.client.images.get(t).attrs["RootFS"]["Layers"] for r, t in tags.items()}
+    shared = len([a for a, b in zip(layers["server"], layers["worker"]) if a == b])
+    assert shared >= 3, "the worker image does not share the base and core layers of the server image"
+    for role, tag in tags.items():
+        img = stack.client.images.get(tag)
+        cfg = img.attrs["Config"]
+        print(f"{tag}: user {cfg['User']}, entrypoint {cfg['Entrypoint']}, cmd {cfg['Cmd']}, "
+              f"{shared} of {len(layers[role])} layers shared")
+        assert cfg["Entrypoint"] == ["rlps"] and cfg["Cmd"] == [role]
+        assert cfg["User"].split(":")[0] not in ("", "0", "root")
+        assert cfg["Healthcheck"]["Test"][1:] == ["/opt/rlps/bin/python", "/opt/rlps/bin/rlps-healthcheck"]
+        out = stack.client.containers.run(tag, ["--help"], remove=True, network_mode="none")
+        assert b"server" in out and b"worker" in out
+        # CPU torch, non-root at run time; the extras only where they belong
+        probe = ("import importlib.util as u, os, torch; "
+                 f"print(os.getuid(), torch.__version__, torch.cuda.is_available(), "
+                 f"*[m for m in {EXTRAS + NOT_IN_IMAGES!r} if u.find_spec(m)])")
+        out = stack.client.containers.run(tag, ["-c", probe], entrypoint=["python"], remove=True,
+                                          network_mode="none").decode()
+        uid, version, cuda, *found = out.split()
+        assert uid != "0" and version.endswith("+cpu") and cuda == "False", out
+        assert found == ([] if role == "server" else list(EXTRAS)), (role, found)
+    out = stack.client.containers.run(tags["server"], ["server", "--help"], remove=True, network_mode="none")
+    assert b"--aggregator" in out
 
 
 def test_02_up_and_rounds_advance_with_three_workers(stack):

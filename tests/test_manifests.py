@@ -94,21 +94,68 @@ def k8s_env(docs: list[dict], workload: dict, pod_name: str) -> dict[str, str]:
     return env
 
 
-def dockerfile_runtime() -> dict[str, object]:
-    """ENTRYPOINT, CMD, USER and EXPOSE of the final stage of deploy/Dockerfile."""
+def dockerfile_stages() -> tuple[dict[str, dict], list[str]]:
+    """The stages of deploy/Dockerfile: base (FROM), stages copied from (COPY --from) and
+    ENTRYPOINT, CMD, USER, EXPOSE, HEALTHCHECK, in file order."""
     text = re.sub(r"\\\n", " ", DOCKERFILE.read_text())
-    stages = re.split(r"(?m)^FROM ", text)
-    final = stages[-1]
-    out: dict[str, object] = {}
-    for line in final.splitlines():
+    stages: dict[str, dict] = {}
+    order: list[str] = []
+    cur: dict | None = None
+    for line in text.splitlines():
         word, _, rest = line.strip().partition(" ")
-        if word in ("ENTRYPOINT", "CMD"):
-            out[word] = json.loads(rest)
+        if word == "FROM":
+            parts = rest.split()
+            name = parts[2] if len(parts) == 3 and parts[1].upper() == "AS" else f"stage{len(order)}"
+            cur = stages[name] = {"from": parts[0], "copy_from": [], "config": {}}
+            order.append(name)
+        elif cur is None:
+            continue
+        elif word == "COPY" and (m := re.search(r"--from=(\S+)", rest)):
+            cur["copy_from"].append(m.group(1))
+        elif word in ("ENTRYPOINT", "CMD"):
+            cur["config"][word] = json.loads(rest)
         elif word == "USER":
-            out["USER"] = rest.strip()
+            cur["config"]["USER"] = rest.strip()
         elif word == "EXPOSE":
-            out["EXPOSE"] = [int(p) for p in rest.split()]
+            cur["config"]["EXPOSE"] = [int(p) for p in rest.split()]
+        elif word == "HEALTHCHECK":
+            cur["config"]["HEALTHCHECK"] = rest.strip()
+    return stages, order
+
+
+def dockerfile_runtime(target: str | None = None) -> dict[str, object]:
+    """ENTRYPOINT, CMD, USER, EXPOSE and HEALTHCHECK of a target of deploy/Dockerfile (default:
+    the last stage, what `docker build` without --target makes), inherited along FROM."""
+    stages, order = dockerfile_stages()
+    name = target or order[-1]
+    assert name in stages, f"deploy/Dockerfile has no stage {name}"
+    chain = []
+    while name in stages:
+        chain.append(name)
+        name = stages[name]["from"]
+    out: dict[str, object] = {}
+    for n in reversed(chain):
+        out.update(stages[n]["config"])
     return out
+
+
+def dockerfile_closure(target: str) -> set[str]:
+    """Every stage whose files can end up in `target` (its FROM chain and COPY --from, transitively)."""
+    stages, _ = dockerfile_stages()
+    seen: set[str] = set()
+    todo = [target]
+    while todo:
+        n = todo.pop()
+        if n in seen or n not in stages:
+            continue
+        seen.add(n)
+        todo += [stages[n]["from"], *stages[n]["copy_from"]]
+    return seen
+
+
+def image_repo(image: str) -> str:
+    """registry.example.com/rlps-server:0.1.0 -> rlps-server"""
+    return image.rsplit("/", 1)[-1].split("@")[0].split(":")[0]
 
 
 def cli_flags(sub: str) -> set[str]:
@@ -229,15 +276,19 @@ def test_prod_servicemonitor_selects_server_and_workers():
 @pytest.mark.parametrize("target", ["base", "overlays/dev", "overlays/prod"])
 def test_manifests_agree_with_each_other_and_the_image(target):
     docs = kustomize(target)
-    image = dockerfile_runtime()
+    image = dockerfile_runtime("server")
     server = find(docs, "StatefulSet", "rlps-server")
     workers = find(docs, "Deployment", "rlps-worker")
     srv, wrk = container(server), container(workers)
     senv = k8s_env(docs, server, "rlps-server-0")
     wenv = k8s_env(docs, workers, "rlps-worker-x")
 
+    # one image per role: the server runs the server image, the workers the worker image
+    assert image_repo(srv["image"]) == "rlps-server", srv["image"]
+    assert image_repo(wrk["image"]) == "rlps-worker", wrk["image"]
+    assert dockerfile_runtime("server")["CMD"] == ["server"] and dockerfile_runtime("worker")["CMD"] == ["worker"]
     # the image's entrypoint runs: no command override, args start with the role
-    assert image["ENTRYPOINT"] == ["rlps"]
+    assert image["ENTRYPOINT"] == dockerfile_runtime("worker")["ENTRYPOINT"] == ["rlps"]
     assert "command" not in srv and "command" not in wrk
     assert srv["args"][0] == "server" and wrk["args"][0] == "worker"
     # one server; the barrier size is the number of worker replicas
@@ -276,6 +327,7 @@ def test_manifests_agree_with_each_other_and_the_image(target):
     assert "--resume" in args
     # non-root, as the image's USER; resources everywhere
     uid = int(str(image["USER"]).split(":")[0])
+    assert dockerfile_runtime("worker")["USER"] == image["USER"]
     for w in (server, workers):
         sc = w["spec"]["template"]["spec"]["securityContext"]
         assert sc["runAsNonRoot"] is True and sc["runAsUser"] == uid
@@ -331,6 +383,40 @@ def test_env_and_flags_are_real_cli_flags():
     assert checked > 20
 
 
+# --------------------------------------------------------------------------- the images
+
+
+def test_dockerfile_has_one_image_per_role():
+    """server: the core dependencies only; worker: the same layers plus the worker extra."""
+    stages, order = dockerfile_stages()
+    assert {"server", "worker"} <= stages.keys()
+    assert order[-1] == "server", "`docker build` without --target should give the lean server image"
+    # nothing of the worker extra reaches the server image
+    assert "worker-deps" not in dockerfile_closure("server")
+    assert "worker-deps" in dockerfile_closure("worker")
+    # both on the same runtime stage: the base and the core dependencies are shared layers
+    assert stages["server"]["from"] == stages["worker"]["from"]
+    text = DOCKERFILE.read_text()
+    assert "requirements.py /tmp/pyproject.toml --only worker" in text
+    assert "requirements.py /tmp/pyproject.toml >" in text  # the core, no extra
+    for role in ("server", "worker"):
+        rt = dockerfile_runtime(role)
+        assert rt["ENTRYPOINT"] == ["rlps"] and rt["CMD"] == [role]
+        assert str(rt["USER"]).split(":")[0] not in ("", "0", "root")
+        assert set(rt["EXPOSE"]) >= {50051, 9100}
+
+
+def test_compose_health_checks_are_the_images():
+    """compose runs the image's own check (deploy/healthcheck.py), only more often."""
+    hc = str(dockerfile_runtime("server")["HEALTHCHECK"])
+    image_cmd = json.loads(hc[hc.index("CMD ") + 4:])
+    assert image_cmd[-1] == "/opt/rlps/bin/rlps-healthcheck"
+    assert "COPY deploy/healthcheck.py /opt/rlps/bin/rlps-healthcheck" in DOCKERFILE.read_text()
+    services = compose_services()
+    for name in ("parameter-server", "worker"):
+        assert services[name]["healthcheck"]["test"] == ["CMD", *image_cmd], name
+
+
 # --------------------------------------------------------------------------- compose
 
 
@@ -369,6 +455,13 @@ def test_compose_file():
     # the image's entrypoint runs: command is the role
     assert "entrypoint" not in server and "entrypoint" not in worker
     assert cmd[0] == "server" and worker["command"][0] == "worker"
+    # one image per role, each built from its target of deploy/Dockerfile
+    for svc, role in ((server, "server"), (worker, "worker")):
+        assert svc["build"]["dockerfile"] == "deploy/Dockerfile" and svc["build"]["target"] == role
+        assert image_repo(svc["image"]) == f"rlps-{role}", svc["image"]
+        assert dockerfile_runtime(role)["CMD"] == [role]
+    over = compose_services({"RLPS_SERVER_IMAGE": "reg/s:1", "RLPS_WORKER_IMAGE": "reg/w:1"})
+    assert over["parameter-server"]["image"] == "reg/s:1" and over["worker"]["image"] == "reg/w:1"
 
 
 def test_docker_compose_config_validates():
@@ -490,7 +583,7 @@ class Cluster:
 
 def entry(cmd: list[str]) -> list[str]:
     """The image runs ENTRYPOINT + args; here `rlps` is this virtualenv's entry point."""
-    image = dockerfile_runtime()
+    image = dockerfile_runtime(cmd[0] if cmd and cmd[0] in ("server", "worker") else None)
     argv = list(image["ENTRYPOINT"]) + list(cmd)
     assert argv[0] == "rlps"
     return [str(RLPS), *argv[1:]]

@@ -24,7 +24,12 @@ configMapGenerator:
       - RLPS_BARRIER_TIMEOUT=30
       - RLPS_SEED=0
       - RLPS_CHECKPOINT_INTERVAL=1
+# One image per role (deploy/Dockerfile, targets server and worker); the server's
+# has no simulators.
 images:
-  - name: rlps
-    newName: rlps
+  - name: rlps-server
+    newName: rlps-server
+    newTag: latest
+  - name: rlps-worker
+    newName: rlps-worker
     newTag: latest

@@ -77,7 +77,7 @@ spec:
           type: RuntimeDefault
       containers:
         - name: server
-          image: rlps
+          image: rlps-server
           args:
             - server
             - --checkpoint-dir

@@ -36,7 +36,7 @@ spec:
           type: RuntimeDefault
       containers:
         - name: worker
-          image: rlps
+          image: rlps-worker
           args: ["worker"]
           env:
             - name: RLPS_SERVER
