@@ -25,20 +25,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_server import Server  # noqa: E402
+from procstat import cpu_seconds, machine_busy  # noqa: E402
 
 from rlps import ParameterServerClient  # noqa: E402
-
-
-def machine_busy() -> tuple[float, float]:
-    """(busy, total) core-seconds of the whole machine so far, from /proc/stat."""
-    f = [int(x) for x in open("/proc/stat").readline().split()[1:]]
-    hz = os.sysconf("SC_CLK_TCK")
-    return (sum(f) - f[3] - f[4]) / hz, sum(f) / hz
-
-
-def cpu_seconds(pid: int) -> float:
-    f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def client(n, cmds, results):
