@@ -435,7 +435,33 @@ def quick_grid() -> Grid:
     )
 
 
-PRESETS = {"paper": paper_grid, "quick": quick_grid}
+#: The headline claim's budget: with 2 workers, 600k env steps is about 150 rollouts of
+#: 2 x 2000 steps, the paper's "150+" update steps for LunarLander (Table converge).
+LL_CLAIM_STEPS = 600_000
+ALL_RULES = PAPER_RULES + ("r-weighted-normalized", "l-weighted-normalized")
+
+
+def ll_claim_grid() -> Grid:
+    """The paper's headline claim (L-Weighted at 160 % of Baseline-sum's mean reward on
+    LunarLander): LunarLander-v3 continuous, small network, all seven rules, seeds 0-9,
+    2 workers, 600k env steps per run (about 150 rollouts: the paper's "150+" update
+    steps, Table converge, read as rollouts). See docs/results/budgets.md."""
+    return Grid(name="ll-claim", envs=[replace(LUNAR, max_env_steps=LL_CLAIM_STEPS)], workers=2,
+                blocks=[Block((LUNAR.label,), ALL_RULES, ("small",), tuple(range(10)))],
+                note=ll_claim_grid.__doc__ or "")
+
+
+def ll_nets_grid() -> Grid:
+    """The paper's network-size comparison: LunarLander-v3 continuous with the medium
+    (~45k) and large (~750k) networks, sum, r-weighted and l-weighted, seeds 0-4, at the
+    ll-claim budget (2 workers, 600k env steps)."""
+    return Grid(name="ll-nets", envs=[replace(LUNAR, max_env_steps=LL_CLAIM_STEPS)], workers=2,
+                blocks=[Block((LUNAR.label,), ("sum", "r-weighted", "l-weighted"), ("medium", "large"),
+                              tuple(range(5)))],
+                note=ll_nets_grid.__doc__ or "")
+
+
+PRESETS = {"paper": paper_grid, "quick": quick_grid, "ll-claim": ll_claim_grid, "ll-nets": ll_nets_grid}
 
 
 def grid_from_args(

@@ -49,7 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("expdir", help="experiment folder (runs/, logs/, experiment.json, status.json)")
     g = p.add_argument_group("grid (a preset or a file, overridden by the other flags; or flags alone)")
-    g.add_argument("--preset", choices=sorted(gridmod.PRESETS), help="paper: the paper's Results grid; quick: about an hour on 2 cores")
+    g.add_argument("--preset", choices=sorted(gridmod.PRESETS), help="paper: the paper's Results grid; quick: about an hour on 2 cores; ll-claim: LunarLander, 7 rules x 10 seeds at 600k steps; ll-nets: the network sizes on LunarLander")
     g.add_argument("--config", metavar="FILE", help="grid file (.toml, .yaml/.yml or .json)")
     g.add_argument("--env", action="append", metavar="ID[:JSON]", help='environment, e.g. CartPole-v1 or \'LunarLander-v3:{"continuous": true}\' (repeatable)')
     g.add_argument("--rules", metavar="R1,R2", help="aggregation rules, e.g. sum,avg,r-weighted,l-weighted,fedavg")
