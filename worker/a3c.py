@@ -1,0 +1,52 @@
+"""A3C's n-step advantage actor-critic loss (Mnih et al. 2016), the paper's A3C equation.
+
+The paper writes the policy update as
+    grad log pi(a_t|s_t; theta') (R_t - V(s_t; theta_v)) + beta grad H(pi(s_t; theta'))
+with R_t the n-step return. As a loss to minimise over one segment of n steps:
+
+    R_t   = r_t + gamma R_{t+1},  R_{t+n} = V(s_{t+n}) (0 after a terminal step)
+    loss  = mean_t [ -log pi(a_t|s_t) (R_t - V(s_t)).detach()
+                     + vf_coef (R_t - V(s_t))^2 / 2
+                     - beta H(pi(s_t)) ]
+
+Episode ends inside the segment restart the recursion: a terminal step bootstraps
+nothing, a truncated one bootstraps from V of its final observation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@torch.no_grad()
+def n_step_returns(rewards: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
+                   ends: torch.Tensor, gamma: float) -> torch.Tensor:
+    """R_t for one segment (1-D, time first); `next_values[t]` is V of the observation after step t."""
+    out = torch.empty_like(rewards)
+    running = torch.zeros((), dtype=rewards.dtype)
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        if ends[t] or t == rewards.shape[0] - 1:  # the recursion restarts from this step's bootstrap
+            running = torch.zeros((), dtype=rewards.dtype) if terminated[t] else next_values[t]
+        running = rewards[t] + gamma * running
+        out[t] = running
+    return out
+
+
+@dataclass
+class A3CLoss:
+    loss: torch.Tensor
+    policy_loss: torch.Tensor
+    value_loss: torch.Tensor
+    entropy: torch.Tensor
+
+
+def a3c_loss(logprob: torch.Tensor, entropy: torch.Tensor, values: torch.Tensor, returns: torch.Tensor, *,
+             beta: float = 0.01, vf_coef: float = 0.5) -> A3CLoss:
+    """The loss of one segment from the current policy's log pi(a_t|s_t), H(pi(s_t)) and V(s_t)."""
+    advantages = (returns - values).detach()
+    policy_loss = -(logprob * advantages).mean()
+    value_loss = 0.5 * ((returns - values) ** 2).mean()
+    ent = entropy.mean()
+    return A3CLoss(policy_loss + vf_coef * value_loss - beta * ent, policy_loss, value_loss, ent)
