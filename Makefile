@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TRAIN_ARGS ?=
 
-.PHONY: all venv system-packages train test test-docker test-netns test-deploy proto bench images clean
+.PHONY: all venv system-packages train test test-docker test-netns test-deploy proto bench images report clean
 
 all: test
 
@@ -64,6 +64,17 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_round.py
 	$(BIN)/python bench/bench_server.py
 	$(BIN)/python bench/bench_worker.py
+
+# Regenerate docs/results/<preset>/ (REPORT.md and its figures) from every experiment folder
+# docs/results/data/<preset>/ in the repository: the round logs alone, nothing else needed.
+report: $(STAMP)
+	@set -e; found=0; \
+	for d in docs/results/data/*/; do \
+	  [ -f "$$d/experiment.json" ] || continue; found=1; p=$$(basename "$$d"); \
+	  echo "rlps report $${d%/} --out docs/results/$$p"; \
+	  $(BIN)/rlps report "$${d%/}" --out "docs/results/$$p"; \
+	done; \
+	[ $$found = 1 ] || echo "no experiment folder under docs/results/data/"
 
 # The two role images (deploy/Dockerfile), with a Docker engine and its registry at hand.
 images:

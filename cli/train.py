@@ -238,17 +238,22 @@ class Run:
             plot_rewards(self.dir / "rounds.jsonl", self.dir / "reward_curve.png", self.target, self.name)
         except Exception as e:  # a plot must never lose the run's data
             print(f"reward curve not written: {e}", file=sys.stderr)
+        from rlps.experiments.store import complete_reason  # the one rule of a finished run
+
         r = self.last
         solved = self.reason.startswith("target")
-        # complete: the run ended by its own rule (target or a budget), not by a signal or dead workers.
-        complete = solved or "budget" in self.reason
+        # complete: the run ended by its own rule (target or a budget), not by a signal or dead
+        # workers. `rlps experiment` skips, and `rlps report` uses, only runs whose done.json says so.
+        complete = complete_reason(self.reason)
         done = {"name": self.name, "reason": self.reason, "complete": complete, "solved": solved,
                 "seconds": time.monotonic() - self.t0,
                 "rounds": r.version if r else 0, "env_steps": r.env_steps if r else 0,
                 "final_reward_mean": r.reward_mean if r else None,
                 "running_reward": sum(self.recent) / len(self.recent) if self.recent else None,
                 "target_reward": self.target, "worker_exit_codes": [p.returncode for p in self.procs]}
-        (self.dir / "done.json").write_text(json.dumps(done, indent=2))
+        tmp = self.dir / "done.json.tmp"  # written last, and atomically: it is the run's verdict
+        tmp.write_text(json.dumps(done, indent=2))
+        os.replace(tmp, self.dir / "done.json")
         print(f"{self.name}: {self.reason}; {done['rounds']} rounds, {done['env_steps']:,} env steps, "
               f"{done['seconds']:.1f} s -> {self.dir}")
         return 0 if complete else 1

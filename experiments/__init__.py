@@ -6,8 +6,10 @@ What the paper fixes:
 
 ``rlps experiment`` (entry points ``runner.add_arguments`` / ``runner.run``):
 
-* ``grid``      - environments x rules x nets x seeds, presets ``paper`` and ``quick``, grid files
-* ``store``     - the experiment folder: experiment.json, status.json, done markers, the lock
+* ``grid``      - environments x rules x nets x seeds, presets (``paper``, ``quick``, ``ll-claim``,
+                ``ll-nets``, ``others``), grid files
+* ``store``     - the experiment folder: experiment.json, status.json, the one rule of a finished run
+                (``done_state``), packed round logs (rounds.jsonl.gz), portable records, the lock
 * ``procs``     - one run's processes: start ``rlps train``, reap, stop, find stragglers by marker
 * ``tail``      - follows a growing round log
 * ``views``     - progress, plain lines or rich
@@ -22,6 +24,7 @@ What the paper fixes:
 * ``cells``     - those numbers per (environment, network), shared by tables and figures
 * ``markdown``  - number formats, tables, definitions, the experiment folder as a portable path
 * ``tables``    - the report's tables
+* ``claims``    - "The paper's claims": one row per claim, 95 % interval, verdict (``claims.decide``)
 * ``figures``   - the PNG figures (matplotlib)
 * ``report``    - REPORT.md: the sections in order, and the command line
 

@@ -21,21 +21,24 @@ from .grid import EnvSpec, RunSpec
 from .paper import BASELINE
 from .scheduler import Scheduler
 from .stats import rollout_rounds
-from .store import ROUND_LOG, atomic_write_json
+from .store import atomic_write_json, portable_command, read_round_text, round_log_path
 from .views import View
 
 ESTIMATE_FILE = "estimate.json"
 
 
-def measure_rounds(path: Path) -> dict[str, float] | None:
-    """Steady speed of a finished run from its round log: seconds per round and
+def measure_rounds(path: Path | None) -> dict[str, float] | None:
+    """Steady speed of a finished run from its round log (``rounds.jsonl`` or, packed,
+    ``rounds.jsonl.gz``; a run folder is looked into): seconds per round and
     per env step between the first and the last rollout start (a round whose
     env_steps grew; `rlps train` runs K x M rounds per rollout), or over all
     rounds when there was only one rollout."""
     recs = []
-    if not path.exists():
+    if path is not None and Path(path).is_dir():
+        path = round_log_path(Path(path))
+    if path is None or not Path(path).exists():
         return None
-    for line in path.read_text().splitlines():
+    for line in read_round_text(Path(path)).splitlines():
         with contextlib.suppress(json.JSONDecodeError):
             recs.append(json.loads(line))
     recs = [r for r in recs if "time" in r and "env_steps" in r]
@@ -88,7 +91,7 @@ def measure(expdir: Path, runs: Sequence[RunSpec], train_cmd: Sequence[str], rou
         t0 = time.monotonic()
         outcome = sched.run()[0]
         wall = time.monotonic() - t0
-        m = measure_rounds(probe.run_dir(calib) / ROUND_LOG)
+        m = measure_rounds(probe.run_dir(calib))
         if outcome.state != "done" or m is None:
             print(f"estimate: measuring run for {cell} did not finish ({outcome.state}); see {sched.log_path(probe)}")
             return None
@@ -118,7 +121,7 @@ def estimate(expdir: Path, runs: Sequence[RunSpec], train_cmd: Sequence[str], pa
         )
     wall = total / parallel
     out = {"cells": results, "runs": len(runs), "parallel": parallel, "total_run_seconds": total, "expected_wall_seconds": wall,
-           "measured_with": list(train_cmd), "measuring_rounds": rounds, "when": time.time()}
+           "measured_with": portable_command(train_cmd), "measuring_rounds": rounds, "when": time.time()}
     atomic_write_json(expdir / ESTIMATE_FILE, out)
     print("\n".join(lines))
     print(f"grid: {len(runs)} runs, {total / 3600:.2f} h of runs, {parallel} at a time -> about {wall / 3600:.2f} h "

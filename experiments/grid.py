@@ -461,7 +461,33 @@ def ll_nets_grid() -> Grid:
                 note=ll_nets_grid.__doc__ or "")
 
 
-PRESETS = {"paper": paper_grid, "quick": quick_grid, "ll-claim": ll_claim_grid, "ll-nets": ll_nets_grid}
+#: Budgets of the ``others`` preset in env steps, from measured per-env-step costs so that
+#: the whole block fits about 4 hours on an idle 2-core machine, a third of it per
+#: environment. Measured CPU cost of a run (`rlps experiment --estimate`, 2 workers, Baseline-sum,
+#: 11- and 201-round runs on 2026-12-15): start-up 7 / 9.4 / 7.5 s plus 0.268 / 0.102 / 0.488 ms
+#: per env step (BipedalWalker / HalfCheetah / HumanoidStandup). Per run at these budgets:
+#: 195 / 193 / 300 s of CPU; 25 x 195 + 25 x 193 + 15 x 300 = 14,200 s = 3.9 h, an upper bound of
+#: the wall time on an idle machine (a run uses both cores). Details: docs/results/budgets.md.
+OTHERS_STEPS = {"BipedalWalker-v3": 700_000, "HalfCheetah-v5": 1_800_000, "HumanoidStandup-v5": 600_000}
+OTHERS_SEEDS = {"BipedalWalker-v3": 5, "HalfCheetah-v5": 5, "HumanoidStandup-v5": 3}
+
+
+def others_grid() -> Grid:
+    """The paper's other three environments at a budget this machine can afford:
+    BipedalWalker-v3, HalfCheetah-v5 and HumanoidStandup-v5, small network, sum, avg,
+    r-weighted, l-weighted and fedavg, seeds 0-4 (0-2 on HumanoidStandup), 2 workers.
+    The budgets (``OTHERS_STEPS``) come from measured per-env-step costs so that the
+    block fits about 4 hours on an idle 2-core machine; they are far below the
+    paper's training lengths, and none of the paper's thresholds (200, 2500, 1.3e5)
+    is expected to be reached. See docs/results/budgets.md."""
+    envs = [EnvSpec(id=e, max_env_steps=OTHERS_STEPS[e]) for e in OTHERS_STEPS]
+    return Grid(name="others", envs=envs, workers=2,
+                blocks=[Block((e.label,), PAPER_RULES, ("small",), tuple(range(OTHERS_SEEDS[e.id]))) for e in envs],
+                note=others_grid.__doc__ or "")
+
+
+PRESETS = {"paper": paper_grid, "quick": quick_grid, "ll-claim": ll_claim_grid, "ll-nets": ll_nets_grid,
+           "others": others_grid}
 
 
 def grid_from_args(

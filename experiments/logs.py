@@ -4,13 +4,17 @@ Layout (written by ``rlps experiment`` / ``rlps train``)::
 
     EXP/experiment.json                      the grid (which runs were asked for)
     EXP/runs/<env>/<rule>/<net>/seed<k>/
-        rounds.jsonl                         one JSON object per round (docs/round-log.md)
+        rounds.jsonl.gz                      one JSON object per round (docs/round-log.md), packed
+                                             once the run finished (rounds.jsonl before; either is read)
         settings.json                        the flags of the run
-        done.json                            present once the run has finished
+        done.json                            written when the run stopped; "complete" says whether it finished
 
-A run folder without ``done.json`` was cut off (or is still running): it is
-listed as incomplete and left out of the numbers. A truncated last line of a
-round log (a run killed while writing) is ignored.
+A run is used only if it finished by the one rule of ``store.done_state``
+(``done.json`` says ``"complete": true``). Any other run folder (no
+``done.json``: cut off or still running; or one that says it is not complete:
+stopped by a signal, its workers died) is listed as incomplete and left out of
+the numbers. A truncated last line of a round log (a run killed while writing)
+is ignored.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import numpy as np
 
 from .grid import EnvSpec
 from .paper import default_threshold
+from .store import done_state, read_round_text, round_log_path
 
 REQUIRED = ("round", "env_steps", "reward_mean")
 
@@ -43,6 +48,7 @@ class RunLog:
     time: np.ndarray = field(repr=False)
     settings: dict[str, Any] = field(default_factory=dict, repr=False)
     problems: list[str] = field(default_factory=list)
+    why: str = ""  # the done_state reason: why it is (not) finished
 
     @property
     def key(self) -> str:
@@ -87,7 +93,10 @@ def read_round_log(path: Path, name: str | None = None) -> tuple[list[dict[str, 
     recs: list[dict[str, Any]] = []
     problems: list[str] = []
     name = str(path) if name is None else name
-    lines = path.read_text(errors="replace").splitlines()
+    try:
+        lines = read_round_text(path).splitlines()
+    except OSError as e:
+        return [], [f"{name}: not readable ({e})"]
     for i, line in enumerate(lines):
         if not line.strip():
             continue
@@ -116,11 +125,11 @@ def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int, name: str 
     problems: list[str] = []
     name = str(run_dir) if name is None else name
     recs: list[dict[str, Any]] = []
-    rl = run_dir / "rounds.jsonl"
-    if rl.exists():
-        recs, problems = read_round_log(rl, f"{name}/rounds.jsonl")
+    rl = round_log_path(run_dir)
+    if rl is not None:
+        recs, problems = read_round_log(rl, f"{name}/{rl.name}")
     else:
-        problems.append(f"{name}: no rounds.jsonl")
+        problems.append(f"{name}: no rounds.jsonl(.gz)")
     settings: dict[str, Any] = {}
     sp = run_dir / "settings.json"
     if sp.exists():
@@ -130,7 +139,7 @@ def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int, name: str 
             problems.append(f"{name}/settings.json: not JSON")
     if settings.get("aggregator") not in (None, rule):
         problems.append(f"{name}: settings.json says aggregator {settings.get('aggregator')!r}, folder says {rule!r}")
-    done = (run_dir / "done.json").is_file()
+    done, why = done_state(run_dir)
     return RunLog(
         env=env,
         rule=rule,
@@ -144,6 +153,7 @@ def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int, name: str 
         time=np.array([float(r.get("time", np.nan)) for r in recs], dtype=np.float64),
         settings=settings,
         problems=problems,
+        why=why,
     )
 
 

@@ -76,3 +76,38 @@ def number_text(v: float) -> str:
 def thresholds_text() -> str:
     """``LunarLander 80, CartPole 400, ...`` for the report's definitions."""
     return ", ".join(f"{fam} {number_text(v)}" for fam, v in PAPER_THRESHOLDS.items())
+
+
+# --------------------------------------------------------------------------- the paper's figures
+
+#: The paper's per-environment tables (Tables cartpole, lunar, bipedal, halfcheetah,
+#: humanoidstandup): (R̄ %, R̄_end %) of Baseline-sum, by family and rule.
+PAPER_PERCENT: dict[str, dict[str, tuple[float, float]]] = {
+    "CartPole": {"r-weighted": (98.29, 99.37), "l-weighted": (99.92, 100.10), "avg": (97.43, 99.24), "fedavg": (90.30, 94.05)},
+    "LunarLander": {"r-weighted": (101.59, 107.85), "l-weighted": (160.24, 137.79), "avg": (0.0, 0.0), "fedavg": (13.82, 0.0)},
+    "BipedalWalker": {"r-weighted": (106.32, 105.65), "l-weighted": (93.92, 91.83), "avg": (82.47, 86.97), "fedavg": (0.0, 0.0)},
+    "HalfCheetah": {"r-weighted": (99.67, 100.72), "l-weighted": (109.84, 105.36), "avg": (103.5, 101.75)},
+    "HumanoidStandup": {"r-weighted": (105.76, 106.97), "l-weighted": (105.29, 106.31)},
+}
+
+#: Section "Average reward and end reward": the mean over the five environments of the
+#: per-environment percentages, (R̄ %, R̄_end %).
+PAPER_AVERAGES: dict[str, tuple[float, float]] = {"r-weighted": (102.33, 104.11), "l-weighted": (113.84, 108.28)}
+
+#: Table converge, the % row: 100 x Baseline-sum's steps / the rule's (above 100 % = faster).
+PAPER_STEPS_PERCENT: dict[str, dict[str, float]] = {
+    "LunarLander": {"r-weighted": 104.28, "l-weighted": 124.49, "avg": 0.0},
+    "CartPole": {"r-weighted": 97.1, "l-weighted": 101.00, "avg": 98.0},
+    "BipedalWalker": {"r-weighted": 120.14, "l-weighted": 87.26, "avg": 72.9},
+    "HalfCheetah": {"r-weighted": 78.96, "l-weighted": 101.98, "avg": 128.72},
+    "HumanoidStandup": {"r-weighted": 132.26, "l-weighted": 130.37},
+}
+
+#: Table variance (the paper's "variance"; on the scale of a standard deviation), by family and rule.
+PAPER_VARIANCE: dict[str, dict[str, float]] = {
+    "CartPole": {"r-weighted": 25.71, "l-weighted": 28.21, "sum": 28.60, "avg": 30.86},
+    "LunarLander": {"r-weighted": 33.37, "l-weighted": 57.37, "sum": 26.92, "avg": 50.87},
+    "BipedalWalker": {"r-weighted": 33.57, "l-weighted": 40.26, "sum": 28.77, "avg": 40.66},
+    "HalfCheetah": {"r-weighted": 256.32, "l-weighted": 515.75, "sum": 115.75, "avg": 229.85},
+    "HumanoidStandup": {"r-weighted": 10652.59, "l-weighted": 5353.33, "sum": 7511.90},
+}

@@ -46,6 +46,16 @@ def default_train_cmd() -> list[str]:
     return [sys.executable, "-m", "rlps.cli", "train"]
 
 
+def resolve_command(cmd: Sequence[str]) -> list[str]:
+    """``--train-cmd`` with every argument that names an existing file relative to here made
+    absolute: runs start in the experiment folder, where a relative path would miss."""
+    out = []
+    for a in cmd:
+        p = Path(a)
+        out.append(str(p.resolve()) if not p.is_absolute() and ("/" in a or p.suffix) and p.exists() else a)
+    return out
+
+
 def _child_setup() -> None:  # runs in the child between fork and exec
     try:
         libc = ctypes.CDLL(None, use_errno=True)
@@ -121,10 +131,14 @@ def run_env(run_dir: Path) -> dict[str, str]:
 
 
 def start(expdir: Path, run: RunSpec, train_cmd: Sequence[str]) -> Running:
-    """Launch ``train_cmd`` for ``run`` in a new session, its output appended to the run's log."""
+    """Launch ``train_cmd`` for ``run`` in a new session, its output appended to the run's log.
+
+    The run starts in the experiment folder with ``--run-dir runs/<key>``, so that what
+    `rlps train` records (settings.json's run_dir and tensorboard folder) is relative
+    to the experiment folder, the same on every machine the folder is cloned to."""
     rd = run.run_dir(expdir)
     rd.parent.mkdir(parents=True, exist_ok=True)
-    argv = list(train_cmd) + run.train_argv(expdir)
+    argv = list(train_cmd) + run.train_argv(".")
     logp = log_path(expdir, run)
     logp.parent.mkdir(parents=True, exist_ok=True)
     log = logp.open("ab")  # earlier attempts of a restarted run stay above
@@ -137,6 +151,7 @@ def start(expdir: Path, run: RunSpec, train_cmd: Sequence[str]) -> Running:
         stdout=log,
         stderr=subprocess.STDOUT,
         env=run_env(rd),
+        cwd=expdir,
         start_new_session=True,
         preexec_fn=_child_setup,
     )

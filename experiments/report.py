@@ -19,13 +19,13 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import stats, tables
+from . import claims, stats, tables
 from .cells import Cell, build_cells, env_sort_key, is_variant
 from .figures import Figures
 from .grid import net_order
 from .logs import Experiment, load_experiment
 from .markdown import definitions, folder_text
-from .paper import BASELINE, rule_label, rule_order
+from .paper import BASELINE, env_family, rule_label, rule_order
 
 
 @dataclass
@@ -75,7 +75,8 @@ class Report:
             "",
             f"Experiment folder: {folder_text(exp.path, self.opt.out)}. "
             f"Generated {_dt.datetime.now().strftime('%Y-%m-%d %H:%M')} by `rlps report` "
-            "from the round logs only (`runs/*/*/*/seed*/rounds.jsonl`, `done.json`, `settings.json`, `experiment.json`).",
+            "from the round logs only (`runs/*/*/*/seed*/rounds.jsonl.gz` or `rounds.jsonl`, `done.json`, `settings.json`, "
+            "`experiment.json`). A run counts only if its `done.json` says `\"complete\": true`.",
             "",
             f"Finished runs: {len(exp.complete())}" + (f" of {len(exp.expected)} in the grid." if exp.expected is not None else "."),
             "",
@@ -147,9 +148,20 @@ class Report:
             self.w(*tables.paper_table(cell, rules, f"{cell.env} ({cell.net} network): {rule_label(base_rule)} vs {rule_label(variant)}"))
             self.figure(self.figures.curves(cell, rules, f"softmax_{cell.env}_{cell.net}_{base_rule}.png"), f"softmax {cell.env}")
 
+    def family(self, env: str) -> str:
+        spec = self.exp.envs.get(env)
+        return env_family(spec.id if spec else env)
+
+    def claims_section(self) -> None:
+        main = self.main_cells()
+        main_keys = {(c.env, c.net) for c in main}
+        other = [c for k, c in sorted(self.cells.items()) if k not in main_keys]
+        self.w(*claims.section(claims.Claims(main, other, self.family, self.opt.reps, self.opt.seed).build()))
+
     # ------------------------------------------------------------------ all
     def write(self) -> Path:
         self.header()
+        self.claims_section()
         self.w(*definitions(self.opt.end_fraction, self.opt.reps))
         self.per_environment()
         self.w(*tables.steps_table(self.main_cells()))
@@ -174,7 +186,7 @@ class Report:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Flags of ``rlps report`` (called by the ``rlps`` dispatcher and by ``python -m rlps.experiments``)."""
     p.description = "Write REPORT.md and PNG figures (the paper's tables, rliable intervals) from an experiment folder's round logs."
-    p.add_argument("expdir", help="experiment folder written by `rlps experiment` (runs/<env>/<rule>/<net>/seed<k>/rounds.jsonl)")
+    p.add_argument("expdir", help="experiment folder written by `rlps experiment` (runs/<env>/<rule>/<net>/seed<k>/rounds.jsonl[.gz])")
     p.add_argument("--out", default="docs/results", help="output folder")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")

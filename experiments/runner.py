@@ -3,8 +3,10 @@
 Each run is ``rlps train ... --run-dir EXP/runs/<env>/<rule>/<net>/seed<k>``
 in its own process group. The command
 
-* skips runs whose folder holds ``done.json`` with a finishing reason
-  (``store``);
+* skips runs whose ``done.json`` says they are complete (``store.done_state``,
+  the one rule); packs a finished run's ``rounds.jsonl`` into
+  ``rounds.jsonl.gz`` (also for runs finished earlier that still have a
+  plain log, when a grid is resumed);
 * restarts from scratch every run that was cut off: leftover processes of that
   run are stopped, the folder is removed and the run is launched again
   (``procs``, ``scheduler``);
@@ -34,9 +36,10 @@ from typing import Any, Sequence
 from . import grid as gridmod
 from .estimate import estimate
 from .grid import Grid, RunSpec
-from .procs import default_train_cmd
+from .procs import default_train_cmd, resolve_command
 from .scheduler import Scheduler, default_parallel
-from .store import EXPERIMENT_FILE, STATUS_FILE, conflicts, exclusive_lock, is_done, read_experiment, run_from_record, save_experiment
+from .store import (EXPERIMENT_FILE, STATUS_FILE, conflicts, exclusive_lock, is_done, pack_finished, read_experiment,
+                    run_from_record, save_experiment)
 from .views import make_view
 
 
@@ -49,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("expdir", help="experiment folder (runs/, logs/, experiment.json, status.json)")
     g = p.add_argument_group("grid (a preset or a file, overridden by the other flags; or flags alone)")
-    g.add_argument("--preset", choices=sorted(gridmod.PRESETS), help="paper: the paper's Results grid; quick: about an hour on 2 cores; ll-claim: LunarLander, 7 rules x 10 seeds at 600k steps; ll-nets: the network sizes on LunarLander")
+    g.add_argument("--preset", choices=sorted(gridmod.PRESETS), help="paper: the paper's Results grid; quick: about an hour on 2 cores; ll-claim: LunarLander, 7 rules x 10 seeds at 600k steps; ll-nets: the network sizes on LunarLander; others: BipedalWalker, HalfCheetah, HumanoidStandup at about 4 h in all on 2 cores")
     g.add_argument("--config", metavar="FILE", help="grid file (.toml, .yaml/.yml or .json)")
     g.add_argument("--env", action="append", metavar="ID[:JSON]", help='environment, e.g. CartPole-v1 or \'LunarLander-v3:{"continuous": true}\' (repeatable)')
     g.add_argument("--rules", metavar="R1,R2", help="aggregation rules, e.g. sum,avg,r-weighted,l-weighted,fedavg")
@@ -108,12 +111,15 @@ def dry_run(expdir: Path, runs: Sequence[RunSpec], train_cmd: Sequence[str], par
     print(gridmod.describe(runs))
     print(f"done {counts['done']}, cut off (will restart) {counts['restart']}, to start {counts['todo']}; parallel {parallel}")
     for r in runs:
-        print(f"{state[r.key]:8s} {r.key}: {' '.join(shlex.quote(a) for a in list(train_cmd) + r.train_argv(expdir.resolve()))}")
+        print(f"{state[r.key]:8s} {r.key}: {' '.join(shlex.quote(a) for a in list(train_cmd) + r.train_argv('.'))}")
     return 0
 
 
 def run_grid(args: argparse.Namespace, expdir: Path, runs: Sequence[RunSpec], train_cmd: Sequence[str], parallel: int) -> int:
     """Run what is not done yet, with a progress view; the exit code of ``run``."""
+    packed = pack_finished(expdir, runs)
+    if packed:
+        print(f"packed the round logs of {packed} run(s) finished earlier (rounds.jsonl -> rounds.jsonl.gz)")
     todo = [r for r in runs if not is_done(r.run_dir(expdir))]
     n_done = len(runs) - len(todo)
     view = make_view(len(runs), n_done, rich=not args.no_progress and sys.stdout.isatty())
@@ -141,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as e:
         print(f"rlps experiment: {e}", file=sys.stderr)
         return 2
-    train_cmd = shlex.split(args.train_cmd) if args.train_cmd else default_train_cmd()
+    train_cmd = resolve_command(shlex.split(args.train_cmd)) if args.train_cmd else default_train_cmd()
     workers = max(r.workers for r in runs) if runs else 1
     parallel = args.parallel or default_parallel(workers)
     if args.dry_run:

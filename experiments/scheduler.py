@@ -1,8 +1,9 @@
 """Running a list of runs, ``parallel`` at a time, until done or told to stop.
 
-A finished run is one whose folder holds a ``done.json`` with a finishing
-reason; anything else is restarted from scratch next time, so the scheduler
-never has to resume a run halfway. On SIGINT/SIGTERM it stops its runs and
+A finished run is one whose ``done.json`` says it is complete
+(``store.done_state``); its round log is then packed to ``rounds.jsonl.gz``.
+Anything else is restarted from scratch next time, so the scheduler never has
+to resume a run halfway. On SIGINT/SIGTERM it stops its runs and
 returns; the caller turns that into the exit code.
 """
 
@@ -18,7 +19,7 @@ from typing import Any, Sequence
 from . import procs
 from .grid import RunSpec
 from .procs import Running
-from .store import Outcome, done_state, log_path, pid_path, record_outcome
+from .store import Outcome, done_state, log_path, pack_run, pid_path, record_outcome
 from .views import View
 
 
@@ -73,13 +74,17 @@ class Scheduler:
         a.log.close()
         a.tail.poll()
         secs = time.monotonic() - a.started
-        detail = f"see {self.log_path(a.run)}"
+        detail = f"see {self.log_path(a.run).relative_to(self.expdir).as_posix()}"
         if state is None:
             ok, why = done_state(a.run_dir)
             state = "done" if ok else "failed"
             detail = f"exit code {rc}, {why}; {detail}"
             procs.stop_marked(a.run_dir)  # workers run in sessions of their own and must not outlive the run
         if state == "done":
+            try:
+                pack_run(a.run_dir, self.expdir)
+            except OSError as e:  # the plain log stays; the next invocation packs it
+                self.view.message(f"{a.run.key}: round log not packed ({e})")
             with contextlib.suppress(FileNotFoundError):
                 pid_path(self.expdir, a.run).unlink()
             detail = ""

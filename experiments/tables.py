@@ -234,8 +234,9 @@ def missing_section(exp: Experiment) -> list[str]:
         out += [md_table(["env/rule/net", "seeds missing"], rows), ""]
     inc = exp.incomplete()
     if inc:
-        out += ["Run folders without `done.json` (cut off or still running; not used): "
-                + ", ".join(f"`{r.key}` ({r.n} rounds)" for r in inc), ""]
+        out += ["Run folders that did not finish (no `done.json`: cut off or still running; or `done.json` says "
+                "not complete: stopped by a signal, or its workers died; not used): "
+                + ", ".join(f"`{r.key}` ({r.n} rounds; {r.why})" for r in inc), ""]
     extra = [p for p in exp.problems if "truncated last line" not in p]
     if extra:
         out += ["Problems while reading the logs:", "", *[f"- {p}" for p in extra[:50]], ""]

@@ -51,7 +51,7 @@ child = None
 if a.spawn_child:  # like a worker process that could outlive its parent
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
 with open(os.environ["STANDIN_INVOCATIONS"], "a") as f:
-    f.write(json.dumps({"run_dir": a.run_dir, "pid": os.getpid(), "child": child.pid if child else None,
+    f.write(json.dumps({"run_dir": os.path.abspath(a.run_dir), "run_dir_arg": a.run_dir, "cwd": os.getcwd(), "pid": os.getpid(), "child": child.pid if child else None,
                         "marker": os.environ.get("RLPSEXP_RUN"), "rlps_env": sorted(k for k in os.environ if k.startswith("RLPS_")),
                         "argv": sys.argv[1:]}) + "\n")
 os.makedirs(a.run_dir, exist_ok=True)
@@ -73,7 +73,7 @@ with open(os.path.join(a.run_dir, "rounds.jsonl"), "a") as f:
 if child:
     child.terminate()
 with open(os.path.join(a.run_dir, "done.json"), "w") as f:
-    json.dump({"reason": "round budget used", "rounds": i, "env_steps": steps}, f)
+    json.dump({"reason": "round budget used", "complete": True, "rounds": i, "env_steps": steps}, f)
 '''
 
 
@@ -304,9 +304,17 @@ def test_cut_off_grid_resumes(tmp_path, standin, monkeypatch):
     assert all(counts[k] == 1 for k in before)
     assert counts[cut_key] == 2
     assert sum(counts.values()) == 6 + 1
-    # redone from scratch: one complete log of 8 rounds, numbered from 0
-    lines = [json.loads(x) for x in (exp / "runs" / cut_key / "rounds.jsonl").read_text().splitlines()]
+    # redone from scratch: one complete log of 8 rounds, numbered from 0, packed once finished
+    cut_dir = exp / "runs" / cut_key
+    assert not (cut_dir / "rounds.jsonl").exists() and (cut_dir / "rounds.jsonl.gz").exists()
+    lines = [json.loads(x) for x in store.read_round_text(store.round_log_path(cut_dir)).splitlines()]
     assert [r["round"] for r in lines] == list(range(8))
+    for k in done_dirs(exp):  # every finished run's log is packed, the runs finished before the kill too
+        assert store.round_log_path(exp / "runs" / k).name == "rounds.jsonl.gz", k
+    # runs start in the experiment folder with a relative --run-dir: nothing records this machine's paths
+    assert all(i["run_dir_arg"].startswith("runs/") and i["cwd"] == str(exp.resolve()) for i in invocations(inv))
+    assert str(tmp_path) not in (exp / "experiment.json").read_text()
+    assert str(tmp_path) not in (exp / "status.json").read_text()
     status = json.loads((exp / "status.json").read_text())
     assert all(status[k]["state"] == "done" for k in counts)
     # a third invocation has nothing left to do
@@ -430,6 +438,49 @@ def test_done_marker_reasons(tmp_path):
     (rd / "done.json").write_text("{trunc")
     assert not store.is_done(rd)
     for reason, ok in (("round budget 4 used", True), ("env-step budget 100 used", True), ("interrupted", False),
-                       ("every worker exited (see worker-*.log)", False)):
-        (rd / "done.json").write_text(json.dumps({"reason": reason}))
+                       ("every worker exited (see worker-*.log)", False), ("terminated (SIGTERM)", False)):
+        (rd / "done.json").write_text(json.dumps({"reason": reason}))  # older done.json: judged by its reason
         assert store.is_done(rd) is ok, reason
+        (rd / "done.json").write_text(json.dumps({"reason": reason, "complete": ok}))  # rlps train's field decides
+        assert store.is_done(rd) is ok, reason
+    (rd / "done.json").write_text(json.dumps({"reason": "round budget 4 used", "complete": False}))
+    assert not store.is_done(rd)
+
+
+def test_sigtermed_run_is_restarted(tmp_path, standin):
+    """A run whose done.json says complete false (rlps train after SIGTERM) is redone, not skipped."""
+    exp = tmp_path / "exp"
+    res = run_cli(base_args(exp, standin, "--seeds", "1", "--rules", "sum", "--max-rounds", "2"))
+    assert res.returncode == 0, res.stdout + res.stderr
+    rd = exp / "runs" / "CartPole-v1/sum/small/seed0"
+    (rd / "done.json").write_text(json.dumps({"reason": "terminated (SIGTERM)", "complete": False}))
+    res = run_cli([str(exp), "--train-cmd", standin[0], "--no-progress"])
+    assert res.returncode == 0 and "0 done (skipped), 1 to run" in res.stdout, res.stdout
+    assert store.is_done(rd) and len(invocations(standin[1])) == 2
+
+
+def test_finished_runs_with_plain_logs_are_packed_on_resume(tmp_path, standin):
+    exp = tmp_path / "exp"
+    res = run_cli(base_args(exp, standin, "--seeds", "2", "--rules", "sum", "--max-rounds", "2"))
+    assert res.returncode == 0, res.stdout + res.stderr
+    rd = exp / "runs" / "CartPole-v1/sum/small/seed0"
+    # as left by a runner from before packing: plain log, absolute run_dir in settings.json
+    (rd / "rounds.jsonl").write_text(store.read_round_text(rd / "rounds.jsonl.gz"))
+    (rd / "rounds.jsonl.gz").unlink()
+    s = json.loads((rd / "settings.json").read_text())
+    (rd / "settings.json").write_text(json.dumps({**s, "run_dir": str(rd.resolve())}))
+    res = run_cli([str(exp), "--train-cmd", standin[0], "--no-progress"])
+    assert res.returncode == 0 and "packed the round logs of 1 run(s)" in res.stdout, res.stdout
+    assert "2 done (skipped), 0 to run" in res.stdout
+    assert (rd / "rounds.jsonl.gz").is_file() and not (rd / "rounds.jsonl").exists()
+    assert json.loads((rd / "settings.json").read_text())["run_dir"] == "runs/CartPole-v1/sum/small/seed0"
+
+
+def test_others_preset():
+    g = gridmod.PRESETS["others"]()
+    runs = g.runs()
+    assert {e.id for e in g.envs} == {"BipedalWalker-v3", "HalfCheetah-v5", "HumanoidStandup-v5"}
+    assert {r.rule for r in runs} == set(gridmod.PAPER_RULES) and g.workers == 2
+    seeds = {e: sorted({r.seed for r in runs if r.env.id == e}) for e in gridmod.OTHERS_STEPS}
+    assert seeds == {"BipedalWalker-v3": list(range(5)), "HalfCheetah-v5": list(range(5)), "HumanoidStandup-v5": [0, 1, 2]}
+    assert len(runs) == 65 and all(e.max_env_steps == gridmod.OTHERS_STEPS[e.id] for e in g.envs)

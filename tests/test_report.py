@@ -276,7 +276,8 @@ def write_run(run_dir: Path, rule: str, env_id: str, seed: int, rewards, steps_p
                    "workers": ws, "dropped": [], "timed_out": False, "duration": 0.4}
             f.write(json.dumps(rec) + "\n")
     if done:
-        (run_dir / "done.json").write_text(json.dumps({"reason": "max-rounds", "rounds": len(rewards)}))
+        (run_dir / "done.json").write_text(json.dumps({"reason": f"round budget {len(rewards)} used", "complete": True,
+                                                       "rounds": len(rewards)}))
 
 
 def synthetic_experiment(root: Path) -> Path:
