@@ -104,6 +104,30 @@ def port(text: str) -> int:
     return value
 
 
+_BYTE_UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9,
+               "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40, "t": 10**12, "tb": 10**12}
+
+
+def byte_size(text: str) -> int:
+    """A number of bytes: 1073741824, 1e9, 512MiB, 1GiB, 2GB (KiB/MiB/GiB powers of 2, kB/MB/GB of 10)."""
+    t = str(text).strip().lower().replace(" ", "")
+    num = t.rstrip("abcdefghijklmnopqrstuvwxyz")
+    unit = t[len(num):]
+    if unit not in _BYTE_UNITS or not num:
+        raise argparse.ArgumentTypeError(f"expected a size in bytes such as 1073741824, 512MiB or 1GiB, got {text!r}")
+    value = int(_number(float, num) * _BYTE_UNITS[unit])
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1 byte, got {text!r}")
+    return value
+
+
+def fraction_below_half(text: str) -> float:
+    value = _number(float, text)
+    if not 0 <= value < 0.5:
+        raise argparse.ArgumentTypeError(f"must be in [0, 0.5), got {value:g}")
+    return value
+
+
 NO_TARGET = "none"
 
 
@@ -278,6 +302,19 @@ BARRIER = Group("barrier and aggregation", (
                         "/dev/shm (falls back to the byte stream by itself)"),
     Flag("--staging-mb", 64.0, "memory for pushes streaming in at once (at least two of them); the rest wait "
                                "in HTTP/2 flow control", type=positive_float),
+    Flag("--clip-norm", None, "scale each push down to this L2 norm (over its parameter tensors) before it is "
+                              "folded; off when unset. Bounds what one lying worker can do under any rule",
+         type=positive_float, metavar="C"),
+    Flag("--trim-fraction", 0.1, "trimmed-mean: per coordinate, drop this fraction beta of the largest and of "
+                                 "the smallest values (floor(beta k) each, at most (k-1)/2)",
+         type=fraction_below_half, metavar="BETA"),
+    Flag("--krum-f", 1, "krum: number of lying workers tolerated, f (needs --workers >= 2f + 3)",
+         type=nonneg_int, metavar="F"),
+    Flag("--krum-m", 1, "krum: average the m best-scored updates (multi-Krum; 1: plain Krum)",
+         type=positive_int, metavar="M"),
+    Flag("--max-buffer-bytes", 1 << 30, "memory the robust rules (median, trimmed-mean, krum) may use to hold a "
+                                        "round's updates, k x model; e.g. 1GiB, 512MiB. A run that needs more is "
+                                        "refused when its model's layout is set", type=byte_size, metavar="BYTES"),
 ))
 
 CHECKPOINTS = Group("checkpoints and logs", (

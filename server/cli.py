@@ -8,6 +8,7 @@ import logging
 import os
 
 from rlps.cli.flags import BARRIER, CHECKPOINTS, SERVER_TRANSPORT, CommandError, UsageError
+from rlps.server import errors
 from rlps.server.app import ServerConfig, serve_forever
 from rlps.server.core import Settings
 
@@ -23,7 +24,9 @@ def settings_from(args: argparse.Namespace) -> Settings:
         raise ValueError(f"--min-workers ({args.min_workers}) cannot be more than --workers ({args.workers})")
     return Settings(barrier_size=args.workers, min_workers=args.min_workers, barrier_timeout=args.barrier_timeout,
                     aggregator=args.aggregator, h=args.h, optimizer=args.optimizer, lr=args.lr, seed=args.seed,
-                    header_timeout=args.header_timeout, shm=args.shm, staging_bytes=int(args.staging_mb * 2**20))
+                    header_timeout=args.header_timeout, shm=args.shm, staging_bytes=int(args.staging_mb * 2**20),
+                    clip_norm=args.clip_norm, trim_fraction=args.trim_fraction, krum_f=args.krum_f,
+                    krum_m=args.krum_m, max_buffer_bytes=args.max_buffer_bytes)
 
 
 def config_from(args: argparse.Namespace) -> ServerConfig:
@@ -58,4 +61,6 @@ def run(args: argparse.Namespace) -> int:
     except OSError as e:  # e.g. "could not bind 0.0.0.0:50051", an unwritable --checkpoint-dir
         hint = " (is the port in use? choose another with --port)" if "bind" in str(e) else ""
         raise CommandError(f"{e}{hint}") from e
+    except errors.Refused as e:  # a checkpoint's layout the settings refuse, e.g. too large for --max-buffer-bytes
+        raise CommandError(str(e)) from e
     return 0

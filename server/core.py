@@ -43,8 +43,8 @@ from rlps.server.model import Model, as_numeric as _numeric
 from rlps.server.records import (Ack, Joined, RoundRecord, Status, WorkerStatus, WorkerWeight, check_metrics,
                                  mean_metrics)
 from rlps.server.released import Released
-from rlps.server.rules import Update, make_rule
-from rlps.server.sums import RoundSums, all_finite, plan
+from rlps.server.rules import Robust, Update, make_rule
+from rlps.server.sums import BufferTooLarge, RoundBuffer, RoundSums, all_finite, clip_scale, plan, push_norm
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
 
@@ -74,6 +74,17 @@ class Settings:
     shm: bool = True
     #: Bytes of staging buffers for pushes streaming at once (at least two buffers).
     staging_bytes: int = 64 << 20
+    #: Scale every push down to this L2 norm (over its PARAMETER tensors) before it is folded.
+    clip_norm: float | None = None
+    #: trimmed-mean: the fraction of values dropped at each end, per coordinate.
+    trim_fraction: float = 0.1
+    #: krum: the number of liars tolerated, and multi-Krum's m (1: plain Krum).
+    krum_f: int = 1
+    krum_m: int = 1
+    #: The most memory a buffered rule (median, trimmed-mean, krum) may hold for a round's
+    #: updates (k rows of the model). 1 GiB: 8 workers of a 32M-parameter float32 model,
+    #: or 300 of the 750k "large" network, yet an OOM-safe bound on a small server host.
+    max_buffer_bytes: int = 1 << 30
 
     def __post_init__(self) -> None:
         if self.barrier_size < 1:
@@ -86,7 +97,26 @@ class Settings:
             raise ValueError("--h must be positive")
         if self.mode != "sync":
             raise ValueError("only --mode sync is implemented")
-        make_rule(self.aggregator)  # fail early on an unknown rule
+        rule = make_rule(self.aggregator, **self.rule_options)  # fail early on an unknown rule or option
+        if self.clip_norm is not None and not self.clip_norm > 0:
+            raise ValueError(f"--clip-norm must be positive, got {self.clip_norm}")
+        if self.clip_norm is not None and rule.update_kind != "gradient":
+            raise ValueError(f"--clip-norm clips gradients; --aggregator {self.aggregator} pushes parameters")
+        if self.max_buffer_bytes < 1:
+            raise ValueError("--max-buffer-bytes must be at least 1")
+        if self.aggregator == "krum":
+            if self.barrier_size < 2 * self.krum_f + 3:
+                raise ValueError(
+                    f"krum with --krum-f {self.krum_f} needs --workers >= {2 * self.krum_f + 3} "
+                    f"(n > 2f + 2, Blanchard et al. 2017); got --workers {self.barrier_size}: add workers or "
+                    f"lower --krum-f")
+            if self.krum_m > self.barrier_size - self.krum_f:
+                raise ValueError(f"--krum-m {self.krum_m} would average liars in: at most --workers - --krum-f "
+                                 f"= {self.barrier_size - self.krum_f}")
+
+    @property
+    def rule_options(self) -> dict:
+        return {"trim_fraction": self.trim_fraction, "krum_f": self.krum_f, "krum_m": self.krum_m}
 
     @property
     def effective_h(self) -> float:
@@ -121,6 +151,11 @@ class Arrival:
     metrics: dict[str, float] = field(default_factory=dict)
     folded: bool = False
     lag: float = 0.0
+    #: L2 norm of the pushed PARAMETER values (before clipping), whether it was clipped,
+    #: and its row in a RoundBuffer (buffered rules).
+    norm: float = 0.0
+    clipped: bool = False
+    row: int = -1
     #: Set when this push may fold (every lower active worker is in).
     turn: asyncio.Event = field(default_factory=asyncio.Event)
     #: Resolved when a staging buffer is granted to a waiting push.
@@ -147,7 +182,8 @@ class Round:
 class ParameterServerCore:
     def __init__(self, settings: Settings, metrics: ServerMetrics | None = None):
         self.settings = settings
-        self.rule = make_rule(settings.aggregator)
+        self.rule = make_rule(settings.aggregator, **settings.rule_options)
+        self.clip_norm = settings.clip_norm
         self.h = settings.effective_h
         self.kind = self.rule.update_kind
         self.shm = settings.shm and shm.available()
@@ -157,7 +193,7 @@ class ParameterServerCore:
         self.metrics = metrics or ServerMetrics()
         self.members: dict[str, Member] = {}
         self._names: dict[str, Member] = {}
-        self.sums: RoundSums | None = None
+        self.sums: RoundSums | RoundBuffer | None = None
         self._staging_free: list[bytearray] = []
         self._staging_used = 0
         self._staging_limit = 2
@@ -175,6 +211,7 @@ class ParameterServerCore:
         self.counters_after_step = (0, 0)
         self.last_round: list[WorkerWeight] = []
         self.last_round_metrics: dict[str, float] = {}
+        self._robust: tuple[np.ndarray, np.ndarray] | None = None
         self.listeners: list[Callable[[RoundRecord], None]] = []
         #: Called in the closing thread after each step; may return a callable
         #: to run afterwards off the event loop (used for checkpoints).
@@ -304,12 +341,12 @@ class ParameterServerCore:
             if segment is not None:
                 await self._expect_no_data(data)
                 await self._wait(arrival.turn)
-                await self._offload(self._validate_and_fold, specs, segment, arrival.score)
+                await self._offload(self._validate_and_fold, specs, segment, arrival)
             else:
                 buffer = await self._stage(arrival)
                 payload = await self._receive(specs, data, header.total_bytes, buffer)
                 await self._wait(arrival.turn)
-                await self._offload(self._fold, specs, payload, arrival.score)
+                await self._offload(self._fold, specs, payload, arrival)
         except BaseException:
             if self.round.arrivals.get(member.worker_id) is arrival:
                 del self.round.arrivals[member.worker_id]
@@ -403,18 +440,32 @@ class ParameterServerCore:
         bad = next(s for s in specs if not all_finite(_numeric(values[s.name], s)))
         raise errors.InvalidUpdate(f"tensor {bad.name!r} has non-finite values", "non_finite")
 
-    def _fold(self, specs: list[Spec], payload: memoryview, score: float) -> None:
+    def _fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
+        """Fold one validated push: its norm measured while folding, or, with --clip-norm,
+        first (and the push scaled down to the bound when above it)."""
         runs = self._plans.get(id(specs))  # specs lists are kept in _accepted_layouts or built anew
         if runs is None or runs[0] is not specs:
             runs = self._plans[id(specs)] = (specs, self.sums.plan(specs))
             if len(self._plans) > 32:
                 self._plans.pop(next(iter(self._plans)))
         runs = runs[1]
-        self.sums.fold_payload(payload, runs, score)
+        scale = None
+        if self.clip_norm is not None:
+            arrival.norm = push_norm(payload, runs)
+            scale = clip_scale(arrival.norm, self.clip_norm)
+            arrival.clipped = scale is not None
+        try:
+            out = self.sums.fold_payload(payload, runs, arrival.score, scale, measure=self.clip_norm is None)
+        except BufferTooLarge as e:  # more pushes than the buffer may hold: refuse this one
+            raise errors.InvalidUpdate(str(e), "buffer_full") from None
+        if isinstance(self.sums, RoundBuffer):
+            arrival.row, out = out
+        if out is not None:
+            arrival.norm = out
 
-    def _validate_and_fold(self, specs: list[Spec], payload: memoryview, score: float) -> None:
+    def _validate_and_fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
         self._validate(specs, payload)
-        self._fold(specs, payload, score)
+        self._fold(specs, payload, arrival)
         self._count_shm_push(specs)
 
     def _count_shm_push(self, specs: list[Spec]) -> None:
@@ -575,6 +626,8 @@ class ParameterServerCore:
         scores = [a.score for a in arrivals]
         alpha, beta = self.rule.coefficients(scores, self.h)
         weights = alpha * np.asarray(scores, np.float64) + beta
+        # A buffered rule's (effective weights, discarded fractions), set by _step.
+        self._robust = None
         round_steps = sum(a.env_steps for a in arrivals)
         # What a checkpoint written during the step must record (the counters move at release).
         self.counters_after_step = (self.rounds_completed + 1, self.env_steps + round_steps)
@@ -582,7 +635,7 @@ class ParameterServerCore:
         version = self.model.version
         post = None
         try:
-            post = await self._offload(self._step, alpha, beta)
+            post = await self._offload(self._step, alpha, beta, [a.row for a in arrivals])
         except Exception:  # never wedge the barrier: release the next version with the weights as they are
             log.exception("round %d: merge or step failed; releasing version %d without this update",
                           version, version + 1)
@@ -591,7 +644,11 @@ class ParameterServerCore:
             self.model.release()
         now = time.monotonic()
         self.metrics.optimizer_step.observe(now - t0)
-        record = self._record(arrivals, weights, now, round_steps)
+        discarded = np.zeros(len(arrivals))
+        if self._robust is not None:
+            weights, discarded = self._robust
+        record = self._record(arrivals, weights, discarded, now, round_steps)
+        self.metrics.discarded_pushes.inc(len(record.discarded))
         self.metrics.barrier_wait.observe(now - (self.round.first_push or now))
         self.metrics.round_duration.observe(now - self.round.opened)
         self.metrics.rounds.inc()
@@ -617,8 +674,11 @@ class ParameterServerCore:
             except Exception:  # a broken listener must not stop training
                 log.exception("round listener failed")
 
-    def _step(self, alpha: float, beta: float):
-        self.sums.merged_into(alpha, beta, self.model.update_buffers)
+    def _step(self, alpha: float, beta: float, rows: list[int]):
+        if isinstance(self.rule, Robust):
+            self._robust = self.rule.merge(self.sums, rows, self.model.update_buffers)
+        else:
+            self.sums.merged_into(alpha, beta, self.model.update_buffers)
         self.model.step(self.sums.statistics(), self.kind)
         self.model.release()
         if self.after_step is None:
@@ -630,7 +690,8 @@ class ParameterServerCore:
                           "be prepared; the latest checkpoint on disk is older", self.model.version)
             return None
 
-    def _record(self, arrivals: list[Arrival], weights: np.ndarray, now: float, round_steps: int) -> RoundRecord:
+    def _record(self, arrivals: list[Arrival], weights: np.ndarray, discarded: np.ndarray, now: float,
+                round_steps: int) -> RoundRecord:
         self.last_round = [
             WorkerWeight(worker_id=a.member.worker_id, worker_index=a.member.index, weight=float(w),
                          reward=a.update.reward, loss=a.update.loss, num_samples=a.update.num_samples)
@@ -643,9 +704,12 @@ class ParameterServerCore:
             loss_mean=float(np.mean([a.update.loss for a in arrivals])), aggregator=self.rule.name,
             workers=[{"id": a.member.worker_id, "index": a.member.index, "reward": a.update.reward,
                       "loss": a.update.loss, "weight": float(w), "samples": a.update.num_samples,
-                      "env_steps": a.env_steps, "lag": a.lag, "metrics": a.metrics}
-                     for a, w in zip(arrivals, weights)],
+                      "env_steps": a.env_steps, "lag": a.lag, "metrics": a.metrics, "norm": a.norm,
+                      "clipped": a.clipped, "discarded": float(d)}
+                     for a, w, d in zip(arrivals, weights, discarded)],
             dropped=list(self.round.dropped), timed_out=self.round.timed_out,
+            clipped=[a.member.worker_id for a in arrivals if a.clipped],
+            discarded=[a.member.worker_id for a, d in zip(arrivals, discarded) if d >= 1.0],
             duration=now - (self.round.first_push or now), round_seconds=now - self.round.opened,
             metrics=dict(self.last_round_metrics))
 
@@ -653,17 +717,28 @@ class ParameterServerCore:
         self.metrics.straggler_lag.observe(a.lag)
         self.metrics.worker_reward.observe(a.update.reward)
         self.metrics.worker_loss.observe(a.update.loss)
+        self.metrics.push_norm.observe(a.norm)
+        if a.clipped:
+            self.metrics.clipped_pushes.inc()
 
     def _update_active_gauge(self) -> None:
         self.metrics.workers_active.set(sum(m.active for m in self.members.values()))
 
     # ------------------------------------------------------------------ layout
     def set_layout(self, specs: list[Spec]) -> None:
+        """The run's tensors. A buffered rule first checks that the barrier's k updates fit in
+        --max-buffer-bytes (refused with reason buffer_too_large; nothing is changed then)."""
+        if self.rule.buffered:  # nothing is changed when the buffer would be too large
+            try:
+                sums = RoundBuffer(specs, self.settings.barrier_size, self.settings.max_buffer_bytes,
+                                   self.rule.name)
+            except BufferTooLarge as e:
+                raise errors.InvalidUpdate(str(e), "buffer_too_large") from None
         self.model.set_layout(specs)
         self._accepted_layouts = {}
         self._last_layout = None
         self._plans: dict[tuple, list] = {}
-        self.sums = RoundSums(specs, weighted=self.rule.scored)
+        self.sums = sums if self.rule.buffered else RoundSums(specs, weighted=self.rule.scored)
         nbytes = sum(s.nbytes for s in specs)
         self._staging_free = []
         self._staging_limit = max(2, self.settings.staging_bytes // max(nbytes, 1))

@@ -16,6 +16,8 @@ import rlps
 
 _SECONDS = (0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600)
 _WEIGHTS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0)
+#: L2 norms of pushes: honest PPO gradients are clipped to 0.5 by the worker; a liar's can be 1e30.
+_NORMS = (1e-4, 1e-3, 0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 100, 1e3, 1e4, 1e6, 1e9, 1e12, 1e20, 1e30)
 _SIGNED = (-1e5, -1e4, -1e3, -300, -100, -30, -10, -3, -1, 0, 1, 3, 10, 30, 100, 200, 300,
            500, 1e3, 3e3, 1e4, 3e4, 1e5, 3e5)
 
@@ -54,6 +56,14 @@ class ServerMetrics:
             "rlps_worker_reward", "Rewards (mean episodic return) carried by pushes.", buckets=_SIGNED, registry=r)
         self.worker_loss = Histogram(
             "rlps_worker_loss", "Losses carried by pushes.", buckets=_SIGNED, registry=r)
+        self.push_norm = Histogram(
+            "rlps_push_norm", "L2 norm of each accepted push over its parameter tensors, before --clip-norm.",
+            buckets=_NORMS, registry=r)
+        self.clipped_pushes = Counter(
+            "rlps_clipped_pushes_total", "Accepted pushes --clip-norm scaled down.", registry=r)
+        self.discarded_pushes = Counter(
+            "rlps_discarded_pushes_total", "Pushes a robust rule (krum, median, trimmed-mean) left out entirely.",
+            registry=r)
         self.round_reward = Gauge("rlps_round_reward_mean", "Mean reward of the last closed round.", registry=r)
         self.optimizer_step = Histogram(
             "rlps_optimizer_step_seconds", "Merge plus optimizer step at the barrier.", buckets=_SECONDS, registry=r)

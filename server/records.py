@@ -97,6 +97,11 @@ class RoundRecord:
     round_seconds: float = 0.0
     #: Mean of each diagnostic over the pushes that sent it (PushHeader.metrics).
     metrics: dict[str, float] = field(default_factory=dict)
+    #: Ids of the pushes --clip-norm scaled down.
+    clipped: list[str] = field(default_factory=list)
+    #: Ids of the pushes a robust rule left out entirely (Krum's unselected; a coordinate-wise
+    #: rule's pushes dropped in every coordinate). Per push: workers[i].discarded.
+    discarded: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -11,6 +11,13 @@ A new rule is one small class: say what its score is and how the round's
 scores give (alpha, beta). Register it with @register("name"). Nothing in the
 barrier or the servicer changes.
 
+The robust rules at the end of this file (coordinate-wise median, trimmed mean,
+Krum and multi-Krum) are not affine in one score: they need all k updates of a
+round at once. They set ``buffered = True`` and the server holds the round's
+updates in a ``sums.RoundBuffer`` (O(k * model) memory, bounded by
+``--max-buffer-bytes``) instead of the running sums; ``merge`` says how the
+buffered updates give the aggregate, the buffer does the blocked arithmetic.
+
 Notation: k = pushes in the round, h = the paper's hyperparameter (the number of
 agents by default, `--h`), r_i reward (mean episodic return of the rollout),
 l_i loss, n_i samples, g_i the pushed gradient (or parameters for FedAvg).
@@ -20,9 +27,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Callable, ClassVar, Sequence
+from typing import TYPE_CHECKING, Callable, ClassVar, Mapping, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from rlps.server.sums import RoundBuffer
 
 
 @dataclass(frozen=True)
@@ -43,6 +53,10 @@ class Rule(ABC):
     #: What the workers push: "gradient" (an optimizer step follows) or
     #: "parameters" (the merged tensors become the new weights).
     update_kind: ClassVar[str] = "gradient"
+    #: Not affine in one score: the round's updates are held whole (sums.RoundBuffer).
+    buffered: ClassVar[bool] = False
+    #: Keyword options the rule takes from the server's settings (make_rule passes only these).
+    options: ClassVar[tuple[str, ...]] = ()
 
     def score(self, u: Update) -> float:
         """The per-push scalar a_i the weights are affine in (0 for uniform rules)."""
@@ -58,7 +72,7 @@ class Rule(ABC):
         return alpha * np.asarray(scores, dtype=np.float64) + beta
 
 
-RULES: dict[str, Callable[[], Rule]] = {}
+RULES: dict[str, Callable[..., Rule]] = {}
 
 
 def register(name: str) -> Callable[[type[Rule]], type[Rule]]:
@@ -70,11 +84,14 @@ def register(name: str) -> Callable[[type[Rule]], type[Rule]]:
     return deco
 
 
-def make_rule(name: str) -> Rule:
+def make_rule(name: str, **options) -> Rule:
+    """The rule called `name`, given the options it takes (the others are ignored, so the
+    server can pass all of its rule settings: trim_fraction, krum_f, krum_m)."""
     try:
-        return RULES[name]()
+        cls = RULES[name]
     except KeyError:
         raise ValueError(f"unknown aggregator {name!r}; choose one of {', '.join(sorted(RULES))}") from None
+    return cls(**{k: v for k, v in options.items() if k in cls.options})
 
 
 def _shares(scores: Sequence[float]) -> tuple[float, float]:
@@ -188,3 +205,111 @@ class FedAvg(Rule):
 
     def coefficients(self, scores, h):
         return _shares(scores)
+
+
+# --------------------------------------------------------------------------- robust rules
+# Defences against workers that lie (finite but huge, or sign-flipped, gradients). Each
+# needs the round's k updates g_1..g_k at once, held by sums.RoundBuffer in worker-index
+# order, and gives the aggregate g together with, per push, an effective weight (its
+# share of g averaged over coordinates; the weights sum to 1) and the fraction of
+# coordinates in which the rule left it out ("discarded", for the round log).
+
+
+class Robust(Rule):
+    """A rule that is not affine in a score: merge() reads every buffered update."""
+
+    scored = False
+    buffered = True
+
+    def coefficients(self, scores, h):
+        # Nominal only (the buffered merge does not use them): as if the k pushes were averaged.
+        return 0.0, 1.0 / len(scores)
+
+    @abstractmethod
+    def merge(self, buffer: "RoundBuffer", rows: Sequence[int], out: Mapping[str, np.ndarray]
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Write the aggregate of the buffered updates `rows` (in worker-index order) into
+        `out`; return (effective weight, discarded fraction) per push."""
+
+
+class _TrimmedBase(Robust):
+    """Coordinate-wise: per coordinate, sort the k values, drop the t smallest and the
+    t largest, average the k - 2t left. Ties are ordered by worker index."""
+
+    def trimmed(self, k: int) -> int:
+        raise NotImplementedError
+
+    def merge(self, buffer, rows, out):
+        k = len(rows)
+        t = self.trimmed(k)
+        kept = buffer.trimmed_mean_into(rows, t, out)  # per push: coordinates it was averaged in
+        n = max(buffer.numel, 1)
+        return kept / (n * (k - 2 * t)), 1.0 - kept / n
+
+
+@register("median")
+class Median(_TrimmedBase):
+    """Coordinate-wise median: g[j] = median_i g_i[j] (the mean of the two middle values
+    for even k). The trimmed mean with t = floor((k - 1) / 2)."""
+
+    def trimmed(self, k):
+        return (k - 1) // 2
+
+
+@register("trimmed-mean")
+class TrimmedMean(_TrimmedBase):
+    """Coordinate-wise trimmed mean (Yin et al. 2018): per coordinate drop the t = floor(beta k)
+    largest and the t smallest values and average the k - 2t others, beta = --trim-fraction
+    in [0, 0.5). At least one value is kept: t <= floor((k - 1) / 2) (then: the median)."""
+
+    options = ("trim_fraction",)
+
+    def __init__(self, trim_fraction: float = 0.1):
+        if not 0.0 <= trim_fraction < 0.5:
+            raise ValueError(f"--trim-fraction must be in [0, 0.5), got {trim_fraction}")
+        self.trim_fraction = float(trim_fraction)
+
+    def trimmed(self, k):
+        return min(int(np.floor(self.trim_fraction * k)), (k - 1) // 2)
+
+
+def krum_scores(d2: np.ndarray, f: int) -> np.ndarray:
+    """Blanchard et al. 2017: score(i) = sum of ||g_i - g_j||^2 over the n - f - 2 updates j != i
+    closest to g_i (n = k pushes), here at least 1 (and at most k - 1) neighbours.
+
+    `d2` is the k x k matrix of squared distances."""
+    k = d2.shape[0]
+    if k == 1:
+        return np.zeros(1)
+    q = min(max(k - f - 2, 1), k - 1)
+    others = np.sort(d2[~np.eye(k, dtype=bool)].reshape(k, k - 1), axis=1)
+    return others[:, :q].sum(axis=1)
+
+
+@register("krum")
+class Krum(Robust):
+    """Krum (Blanchard et al. 2017): g = g_i* with i* = argmin_i score(i) (krum_scores), for at
+    most f = --krum-f liars among n > 2f + 2 workers. Multi-Krum (m = --krum-m > 1): the
+    average of the m updates with the lowest scores. Ties go to the lower worker index."""
+
+    options = ("krum_f", "krum_m")
+
+    def __init__(self, krum_f: int = 1, krum_m: int = 1):
+        if krum_f < 0:
+            raise ValueError(f"--krum-f must be 0 or more, got {krum_f}")
+        if krum_m < 1:
+            raise ValueError(f"--krum-m must be at least 1, got {krum_m}")
+        self.f, self.m = int(krum_f), int(krum_m)
+
+    def select(self, d2: np.ndarray) -> np.ndarray:
+        """Positions (into the round's pushes) of the m best-scored updates, best first."""
+        scores = krum_scores(d2, self.f)
+        return np.argsort(scores, kind="stable")[:min(self.m, len(scores))]
+
+    def merge(self, buffer, rows, out):
+        k = len(rows)
+        chosen = self.select(buffer.sq_distances(rows))
+        buffer.mean_into([rows[i] for i in sorted(chosen)], out)
+        weights, discarded = np.zeros(k), np.ones(k)
+        weights[chosen], discarded[chosen] = 1.0 / len(chosen), 0.0
+        return weights, discarded

@@ -1,4 +1,5 @@
-"""The aggregation rules against the paper's formulas, written out naively here."""
+"""The aggregation rules against the paper's formulas, written out naively here (the robust,
+buffered rules are tested against NumPy in test_robust.py)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,10 @@ from rlps.server.rules import RULES, Update, make_rule
 from rlps.server.sums import RoundSums
 from rlps.wire import Spec
 from rlps.v1 import parameter_server_pb2 as pb
+
+
+#: The rules that are affine in one score (the paper's); the buffered robust ones are not.
+AFFINE = sorted(n for n, r in RULES.items() if not r.buffered)
 
 
 def naive_weights(name: str, rewards, losses, samples, h) -> np.ndarray:
@@ -53,7 +58,7 @@ def _scores(rule, rewards, losses, samples):
     return [rule.score(Update(r, l, n)) for r, l, n in zip(rewards, losses, samples)]
 
 
-@pytest.mark.parametrize("name", sorted(RULES))
+@pytest.mark.parametrize("name", AFFINE)
 @settings(max_examples=150, deadline=None)
 @given(case=rounds())
 def test_weights_match_the_paper(name, case):
@@ -64,7 +69,7 @@ def test_weights_match_the_paper(name, case):
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.parametrize("name", sorted(RULES))
+@pytest.mark.parametrize("name", AFFINE)
 @settings(max_examples=60, deadline=None)
 @given(case=rounds(), seed=st.integers(0, 2**32 - 1), offset=st.sampled_from([0.0, 1e5]))
 def test_streaming_sums_equal_the_naive_merge(name, case, seed, offset):
@@ -118,7 +123,7 @@ def test_weights_sum_to_two_and_normalized_to_one_when_h_is_k(name):
     assert norm.weights(scores, 3).sum() == pytest.approx(1.0)
 
 
-@pytest.mark.parametrize("name", sorted(RULES))
+@pytest.mark.parametrize("name", AFFINE)
 def test_one_worker(name):
     rule = make_rule(name)
     w = rule.weights(_scores(rule, [3.0], [0.7], [10]), 1.0)
@@ -128,7 +133,12 @@ def test_one_worker(name):
 
 def test_unknown_rule_is_refused():
     with pytest.raises(ValueError, match="unknown aggregator"):
-        make_rule("median")
+        make_rule("no-such-rule")
+
+
+def test_the_paper_rules_are_affine_and_the_robust_ones_buffered():
+    assert {"sum", "avg", "r-weighted", "l-weighted", "fedavg"} <= set(AFFINE)
+    assert {n for n, r in RULES.items() if r.buffered} == {"median", "trimmed-mean", "krum"}
 
 
 def test_payload_runs_fold_like_tensor_by_tensor():
@@ -151,3 +161,47 @@ def test_payload_runs_fold_like_tensor_by_tensor():
     assert by_tensor.s0.tobytes() == by_run.s0.tobytes() and by_tensor.s1.tobytes() == by_run.s1.tobytes()
     for k, v in by_run.merged(0.3, 0.1).items():
         assert v.tobytes() == by_tensor.merged(0.3, 0.1)[k].tobytes()
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+@pytest.mark.parametrize("n", [7, 3 * 65536 + 11])
+def test_fold_measures_the_push_norm_and_clips_bit_identically(weighted, n):
+    """The norm the fold measures is the float64 L2 norm over PARAMETER tensors only; folding with
+    scale c equals folding c * g; a push that is not clipped folds exactly as before."""
+    import math
+
+    from rlps.server.sums import clip_scale, push_norm
+    from rlps.wire import payload_views
+
+    layout = [Spec("a", pb.FLOAT32, (n,)), Spec("h", pb.FLOAT16, (5,)), Spec("n", pb.FLOAT64, (3,), pb.STATISTIC)]
+    rng = np.random.default_rng(n)
+    pushes = [{s.name: (rng.standard_normal(s.shape) * 10 ** i).astype(s.numpy_dtype) for s in layout}
+              for i in range(3)]
+    pushes[2]["a"][:4] = 1e30  # finite but huge: its squares overflow float32, not float64
+    plain, clipped = RoundSums(layout, weighted=weighted), RoundSums(layout, weighted=weighted)
+    runs = plain.plan(layout)
+    for i, p in enumerate(pushes):
+        payload = b"".join(bytes(v) for v in payload_views(layout, p))
+        want = math.sqrt(math.fsum(float(x) ** 2 for k in ("a", "h") for x in p[k].astype(np.float64)))
+        got = plain.fold_payload(payload, runs, 1.0 + i)
+        # measured while folding in the push's precision; push_norm (for clipping) in float64
+        assert got == pytest.approx(want, rel=1e-6) and push_norm(payload, runs) == pytest.approx(want, rel=1e-12)
+        exact = push_norm(payload, runs)
+        scale = clip_scale(exact, 5.0)
+        assert (scale is None) == (exact <= 5.0) and clip_scale(exact, None) is None
+        assert clipped.fold_payload(payload, runs, 1.0 + i, scale) == (None if scale else got)
+    # the clipped sums: each push scaled to norm <= 5 (statistics never)
+    scales = [min(1.0, 5.0 / math.sqrt(sum(float((p[k].astype(np.float64) ** 2).sum()) for k in ("a", "h"))))
+              for p in pushes]
+    off = clipped.offsets
+    for k in ("a", "h"):
+        naive = sum(c * p[k].astype(np.float64) for c, p in zip(scales, pushes))
+        np.testing.assert_allclose(clipped.s0[off[k]:off[k] + naive.size], naive, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(clipped.statistics()["n"], plain.statistics()["n"])
+    # a bound no push reaches: the very same bytes as without clipping
+    loose = RoundSums(layout, weighted=weighted)
+    for i, p in enumerate(pushes):
+        payload = b"".join(bytes(v) for v in payload_views(layout, p))
+        loose.fold_payload(payload, runs, 1.0 + i, clip_scale(push_norm(payload, runs), 1e40))
+    assert loose.s0.tobytes() == plain.s0.tobytes()
+    assert not weighted or loose.s1.tobytes() == plain.s1.tobytes()
