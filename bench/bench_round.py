@@ -124,6 +124,7 @@ import math
 import multiprocessing as mp
 import os
 import queue
+import re
 import shlex
 import shutil
 import socket
@@ -207,12 +208,6 @@ def peak_rss_bytes(pid: int | str = "self") -> int:
     except OSError:
         pass
     return 0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def loadavg() -> str:
@@ -420,27 +415,32 @@ class Server:
 
     def __init__(self, workers: int, aggregator: str = "sum", optimizer: str = "sgd",
                  barrier_timeout: float = 3600, ready_timeout: float = 60):
-        self.port = free_port()
-        self.address = f"127.0.0.1:{self.port}"
+        # Port 0: the server binds any free port and prints it in its first line ("rlps server
+        # listening on 127.0.0.1:PORT"); a port picked here and closed before the server binds could be taken.
         self._err = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "rlps.cli", "server", "--host", "127.0.0.1", "--port", str(self.port),
+            [sys.executable, "-m", "rlps.cli", "server", "--host", "127.0.0.1", "--port", "0",
              "--metrics-port", "0", "--workers", str(workers), "--aggregator", aggregator,
              "--optimizer", optimizer, "--lr", str(LR), "--barrier-timeout", str(barrier_timeout)],
             stdout=subprocess.PIPE, stderr=self._err, text=True)
         ready = threading.Event()
+        first: list[str] = []
 
         def drain():  # first line = ready; keep reading so that a full pipe never blocks the server
-            for i, _ in enumerate(self.proc.stdout):
+            for i, line in enumerate(self.proc.stdout):
                 if i == 0:
+                    first.append(line)
                     ready.set()
             ready.set()
 
         threading.Thread(target=drain, daemon=True).start()
-        if not ready.wait(ready_timeout) or self.proc.poll() is not None:
+        m = re.search(r"listening on [^\s,]+:(\d+)", first[0]) if ready.wait(ready_timeout) and first else None
+        if m is None or self.proc.poll() is not None:
             err = self.stderr_tail()
             self.close()
-            raise RuntimeError(f"rlps server did not start: {err}")
+            raise RuntimeError(f"rlps server did not start: {first[:1]} {err}")
+        self.port = int(m.group(1))
+        self.address = f"127.0.0.1:{self.port}"
 
     def stderr_tail(self, n: int = 2000) -> str:
         try:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import socket
 import statistics
 import subprocess
@@ -89,16 +90,11 @@ def _serve() -> None:
 
 
 # ------------------------------------------------------------------ harness
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Server:
     def __init__(self, workers: int, aggregator: str = "sum", optimizer: str = "sgd", barrier_timeout: float = 600):
-        self.port = free_port()
-        args = ["server", "--host", "127.0.0.1", "--port", str(self.port), "--metrics-port", "0",
+        # Port 0: the server binds any free port and prints it ("rlps server listening on
+        # 127.0.0.1:PORT"); a port picked here and closed before the server binds could be taken.
+        args = ["server", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
                 "--workers", str(workers), "--aggregator", aggregator, "--optimizer", optimizer,
                 "--barrier-timeout", str(barrier_timeout)]
         if OVERRIDES["server"]:
@@ -107,7 +103,12 @@ class Server:
         else:
             cmd = [sys.executable, "-m", "rlps.cli"] + args
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        self.proc.stdout.readline()  # "rlps server listening on ..."
+        line = self.proc.stdout.readline()  # "rlps server listening on 127.0.0.1:PORT"
+        m = re.search(r"listening on [^\s,]+:(\d+)", line)
+        if m is None:
+            self.close()
+            raise RuntimeError(f"rlps server did not start (first line {line!r})")
+        self.port = int(m.group(1))
         self.address = f"127.0.0.1:{self.port}"
 
     def _status(self, field: str) -> float:

@@ -1,8 +1,24 @@
-"""Shared fixtures: a real rlps server on loopback, started in-process."""
+"""Shared fixtures: a real rlps server on loopback, started in-process; port helpers.
+
+Ports: a process the tests start binds port 0 and reports the port it got (`rlps server
+--port 0` prints "listening on HOST:PORT", `rlps worker --metrics-port -1` prints
+"metrics on :PORT", ServerHandle has .port); the tests read it with `wait_for_line`.
+Picking a "free" port in the test and closing it before the child binds is a race (another
+port-0 bind may get it first). For the few that cannot report, `held_port` keeps the port
+bound until the child listens on it.
+"""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import re
+import socket
+import subprocess
+import time
 import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +27,8 @@ from prometheus_client.parser import text_string_to_metric_families
 from rlps import ParameterServerClient
 from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.core import Settings
+from rlps.v1 import parameter_server_pb2 as pb
+from rlps.wire import iter_chunks, specs_of
 
 
 @pytest.fixture
@@ -61,3 +79,67 @@ def scrape(server: ServerHandle) -> dict[str, float]:
 
 def weights_bytes(server: ServerHandle) -> bytes:
     return server.call(lambda: server.core.model.snapshot)
+
+
+# --------------------------------------------------------------------------- the core, driven directly
+
+def spec_protos(t):
+    return [s.to_proto() for s in specs_of(t)]
+
+
+async def chunks(tensors, gate: asyncio.Event | None = None, waiting: asyncio.Event | None = None,
+                 consumed: asyncio.Event | None = None, size: int = 16):
+    """A push's data in chunks of `size` bytes, for driving the core directly. `gate`: hold
+    back the second chunk until set, and set `waiting` once the core has taken the first one
+    and asks for the next (the push is provably mid-stream). `consumed`: set when the core
+    asks past the last chunk (all of the data is in)."""
+    for i, c in enumerate(iter_chunks([memoryview(v).cast("B") for v in tensors.values()], size)):
+        if gate is not None and i == 1:
+            if waiting is not None:
+                waiting.set()
+            await gate.wait()
+        yield c
+    if consumed is not None:
+        consumed.set()
+
+
+def header(wid, version, tensors, kind=pb.GRADIENT, reward=0.0, loss=1.0):
+    total = sum(v.nbytes for v in tensors.values())
+    return pb.PushHeader(worker_id=wid, version=version, kind=kind, tensors=spec_protos(tensors), reward=reward,
+                         loss=loss, num_samples=1, total_bytes=total)
+
+
+@contextlib.contextmanager
+def held_port(host: str = "127.0.0.1", port: int = 0) -> Iterator[int]:
+    """A port for a child that cannot bind port 0 and report the port (`rlps server
+    --metrics-port` takes 0 as "off"), held for the whole `with` block: bound with
+    SO_REUSEADDR and never listening, so no other bind (port-0 binds included) can take
+    it, while the child, whose listener sets SO_REUSEADDR as prometheus_client's and
+    gRPC's do, binds it and listens (Linux refuses such a bind only next to a LISTENING
+    socket). Leave the block once the child listens. `port`: hold that one (a server about
+    to restart on the port it had), else any free port."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((host, port))
+        yield s.getsockname()[1]
+
+
+def wait_for_line(path: Path, pattern: str, proc: subprocess.Popen | None = None, timeout: float = 120) -> re.Match:
+    """The first match of `pattern` in the log file `path`, waiting for it (a start line
+    such as "listening on 127.0.0.1:PORT"); fails when `proc` exits first or at `timeout`."""
+    rx = re.compile(pattern)
+    deadline = time.monotonic() + timeout
+    while True:
+        exited = proc is not None and proc.poll() is not None  # before reading: its last words count
+        text = path.read_text(errors="replace") if path.exists() else ""
+        m = rx.search(text)
+        if m:
+            return m
+        assert not exited, f"{path.name}: exited {proc.returncode} before {pattern!r}:\n{text[-3000:]}"
+        assert time.monotonic() < deadline, f"{path.name}: no {pattern!r} in {timeout} s:\n{text[-3000:]}"
+        time.sleep(0.05)
+
+
+#: The start lines' ports: `rlps server` "listening on HOST:PORT[, metrics on :M]", `rlps worker` "metrics on :M".
+LISTENING = r"rlps server listening on [^\s,]+:(\d+)"
+METRICS_ON = r"metrics on :(\d+)"

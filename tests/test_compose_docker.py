@@ -30,7 +30,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -52,21 +51,12 @@ BARRIER_TIMEOUT = 6.0
 DASHBOARD = REPO / "deploy" / "grafana" / "dashboards" / "rlps.json"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Stack:
     """The compose project on the private engine, and what the parts share."""
 
     def __init__(self, client, timer: de.Timer):
         self.client = client
         self.timer = timer
-        self.grpc_port = free_port()
-        self.metrics_port = free_port()
-        self.prom_port = free_port()
         self.env = {k: v for k, v in os.environ.items() if not k.startswith(("RLPS_", "COMPOSE_", "DOCKER_"))}
         self.env.update({
             "DOCKER_HOST": de.DOCKER_HOST,
@@ -74,14 +64,17 @@ class Stack:
             "RLPS_SERVER_IMAGE": de.SERVER_IMAGE,
             "RLPS_WORKER_IMAGE": de.WORKER_IMAGE,
             "PROMETHEUS_IMAGE": "rlps-test-prometheus:local",
+            # Host port 0: the engine publishes each port on a free loopback port of its own
+            # choosing, read back from the container (host_port); nothing is guessed here.
             "RLPS_PUBLISH_ADDR": "127.0.0.1",
-            "RLPS_GRPC_HOST_PORT": str(self.grpc_port),
-            "RLPS_METRICS_HOST_PORT": str(self.metrics_port),
-            "PROMETHEUS_HOST_PORT": str(self.prom_port),
+            "RLPS_GRPC_HOST_PORT": "0",
+            "RLPS_METRICS_HOST_PORT": "0",
+            "PROMETHEUS_HOST_PORT": "0",
             "RLPS_WORKERS": str(WORKERS),
             "RLPS_BARRIER_TIMEOUT": str(BARRIER_TIMEOUT),
         })
         self._client = None
+        self._client_addr = ""
         self.image_sizes = ""
 
     # -- compose
@@ -106,13 +99,26 @@ class Stack:
                        + c.logs(tail=tail).decode(errors="replace"))
         return "\n".join(out)
 
+    def host_port(self, service: str, port: int) -> int:
+        """The loopback host port the engine published `service`'s container `port` on. Read
+        each time: a restarted container is published again, perhaps on another port."""
+        c = self.containers(service)[0]
+        c.reload()
+        bound = (c.attrs["NetworkSettings"]["Ports"] or {}).get(f"{port}/tcp") or []
+        ports = [int(b["HostPort"]) for b in bound if b.get("HostIp") == "127.0.0.1" and b.get("HostPort")]
+        assert ports, f"{c.name} ({c.status}) publishes no 127.0.0.1 port for {port}: {bound}"
+        return ports[0]
+
     # -- the server, from the host, through the published loopback ports
     @property
     def rlps(self):
-        if self._client is None:
+        addr = f"127.0.0.1:{self.host_port('parameter-server', 50051)}"
+        if self._client is None or addr != self._client_addr:
             from rlps import ParameterServerClient
 
-            self._client = ParameterServerClient(f"127.0.0.1:{self.grpc_port}", timeout=5, retries=2)
+            if self._client is not None:
+                self._client.close()
+            self._client, self._client_addr = ParameterServerClient(addr, timeout=5, retries=2), addr
         return self._client
 
     def status(self):
@@ -121,7 +127,8 @@ class Stack:
     def metrics(self) -> dict[str, float]:
         from prometheus_client.parser import text_string_to_metric_families
 
-        text = urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/metrics", timeout=5).read().decode()
+        port = self.host_port("parameter-server", 9100)
+        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
         return {s.name + "".join(f"{{{k}={v}}}" for k, v in sorted(s.labels.items())): s.value
                 for f in text_string_to_metric_families(text) for s in f.samples}
 
@@ -140,7 +147,7 @@ class Stack:
                              + self.logs())
 
     def prom(self, path: str, **params) -> dict:
-        url = f"http://127.0.0.1:{self.prom_port}/api/v1/{path}"
+        url = f"http://127.0.0.1:{self.host_port('prometheus', 9090)}/api/v1/{path}"
         if params:
             url += "?" + urllib.parse.urlencode(params)
         return json.loads(urllib.request.urlopen(url, timeout=5).read())

@@ -10,24 +10,7 @@ import pytest
 from rlps.server import errors
 from rlps.server.core import ParameterServerCore, Settings
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import iter_chunks, specs_of
-
-
-def spec_protos(t):
-    return [s.to_proto() for s in specs_of(t)]
-
-
-async def chunks(tensors, gate: asyncio.Event | None = None):
-    for i, c in enumerate(iter_chunks([memoryview(v).cast("B") for v in tensors.values()], 16)):
-        if gate is not None and i == 1:
-            await gate.wait()
-        yield c
-
-
-def header(wid, version, tensors, kind=pb.GRADIENT, reward=0.0, loss=1.0):
-    total = sum(v.nbytes for v in tensors.values())
-    return pb.PushHeader(worker_id=wid, version=version, kind=kind, tensors=spec_protos(tensors), reward=reward,
-                         loss=loss, num_samples=1, total_bytes=total)
+from conftest import chunks, header, spec_protos
 
 
 async def started(settings: Settings, n: int, init: dict) -> ParameterServerCore:
@@ -41,14 +24,27 @@ async def started(settings: Settings, n: int, init: dict) -> ParameterServerCore
 INIT = {"a": np.zeros(8, np.float32)}
 
 
-def test_cancelled_last_push_does_not_wedge_the_round():
+def test_push_cancelled_mid_stream_counts_nothing_and_the_round_goes_on():
+    """The last push of a round is cancelled (its handler goes away) while its data is half in."""
     async def main():
         core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, INIT)
-        g = {"a": np.ones(8, np.float32)}
+        g = {"a": np.ones(8, np.float32)}  # 32 bytes: two chunks
         await core.push(header("w0", 0, g), chunks(g))
-        task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g)))
-        await task  # the last push is acknowledged once folded ...
-        task.cancel()  # ... and its handler going away cannot stop the close
+        gate, waiting = asyncio.Event(), asyncio.Event()
+        task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g, gate, waiting)))
+        await asyncio.wait_for(waiting.wait(), 5)  # the first chunk is in, the second held back
+        assert not task.done() and not core.arrivals["w1"].folded
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        # Nothing of w1 counted: the round is open with w0's fold only, the model unchanged.
+        assert "w1" not in core.arrivals and core.members["w1"].last_version is None
+        st = core.status()
+        assert (st.version, st.pushes_in_round, core.round.closing) == (0, 1, False)
+        assert np.frombuffer((await core.pull(0))[2], np.float32).tolist() == [0.0] * 8
+        # w1 sends the whole push again: folded once, the round closes with 1 + 1.
+        ack = await asyncio.wait_for(core.push(header("w1", 0, g), chunks(g)), 5)
+        assert not ack.duplicate
         v, _, snap = await asyncio.wait_for(core.pull(1), 5)
         assert v == 1 and np.frombuffer(snap, np.float32).tolist() == [-2.0] * 8
         await core.push(header("w0", 1, g), chunks(g))  # the next round opens normally
@@ -56,15 +52,40 @@ def test_cancelled_last_push_does_not_wedge_the_round():
     asyncio.run(main())
 
 
+def test_push_cancelled_while_waiting_for_its_turn_is_waited_for_again():
+    """w1's data is all in and validated, but it folds only after w0: cancelled while it waits,
+    it is not folded, and w0's fold does not close the round without it."""
+    async def main():
+        core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, INIT)
+        g = {"a": np.ones(8, np.float32)}
+        consumed = asyncio.Event()
+        task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g, consumed=consumed)))
+        await asyncio.wait_for(consumed.wait(), 5)
+        a = core.arrivals["w1"]
+        assert not task.done() and not a.folded and not a.turn.is_set()  # waits for w0's fold
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert "w1" not in core.arrivals
+        await core.push(header("w0", 0, g), chunks(g))
+        st = core.status()
+        assert (st.version, st.pushes_in_round, core.round.closing) == (0, 1, False)  # w1 is waited for
+        await asyncio.wait_for(core.push(header("w1", 0, g), chunks(g)), 5)
+        v, _, snap = await asyncio.wait_for(core.pull(1), 5)
+        assert v == 1 and np.frombuffer(snap, np.float32).tolist() == [-2.0] * 8  # 1 + 1
+    asyncio.run(main())
+
+
 def test_concurrent_retries_of_a_failed_push_fold_once():
     async def main():
         core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, INIT)
         g = {"a": np.ones(8, np.float32)}
-        gate = asyncio.Event()
-        first = asyncio.ensure_future(core.push(header("w0", 0, g), chunks(g, gate)))
-        await asyncio.sleep(0.01)
+        gate, waiting = asyncio.Event(), asyncio.Event()
+        first = asyncio.ensure_future(core.push(header("w0", 0, g), chunks(g, gate, waiting)))
+        await asyncio.wait_for(waiting.wait(), 5)  # the first attempt is mid-stream
         retries = [asyncio.ensure_future(core.push(header("w0", 0, g), chunks(g))) for _ in range(2)]
-        await asyncio.sleep(0.01)
+        await asyncio.sleep(0)  # one loop pass: each retry runs up to its wait for the first attempt
+        assert not any(r.done() for r in retries)
         first.cancel()  # the stream in progress is cut
         results = await asyncio.gather(*retries)
         assert sorted(r.duplicate for r in results) == [False, True]
@@ -122,4 +143,45 @@ def test_pull_of_an_unknown_worker_is_refused():
         with pytest.raises(errors.UnknownWorker):
             await core.pull(0, "ghost")
         assert (await core.pull(0, "w0"))[0] == 0 and (await core.pull(0))[0] == 0
+    asyncio.run(main())
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="core bug: a push cancelled while its fold runs in a thread (models >= 1 MiB) is "
+                          "folded, but forgotten, so its retry folds again; for server/core.py to fix")
+def test_push_cancelled_during_a_threaded_fold_is_counted_once():
+    """Large models fold in a worker thread; the push's handler is cancelled (its client went
+    away) while that thread folds. The thread cannot be stopped, so the push must count as
+    in (a retry is a duplicate) or not at all: after the retry the round holds 1 + 1."""
+    import threading
+
+    async def main():
+        n = 400_000  # 1.6 MB: numeric work runs in threads
+        init = {"a": np.zeros(n, np.float32)}
+        core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, init)
+        g = {"a": np.ones(n, np.float32)}
+        await core.push(header("w0", 0, g), chunks(g, size=1 << 20))
+        in_fold, release, done = threading.Event(), threading.Event(), threading.Event()
+        fold = core._fold
+
+        def held_fold(*args):  # the fold as it is, held in its thread until the handler is cancelled
+            in_fold.set()
+            release.wait(10)
+            try:
+                return fold(*args)
+            finally:
+                done.set()
+
+        core._fold = held_fold
+        task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g, size=1 << 20)))
+        assert await asyncio.to_thread(in_fold.wait, 10)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        release.set()
+        assert await asyncio.to_thread(done.wait, 10)
+        core._fold = fold
+        await asyncio.wait_for(core.push(header("w1", 0, g), chunks(g, size=1 << 20)), 10)
+        v, _, snap = await asyncio.wait_for(core.pull(1), 10)
+        assert v == 1 and np.frombuffer(snap, np.float32)[:4].tolist() == [-2.0] * 4  # not -3: folded twice
     asyncio.run(main())

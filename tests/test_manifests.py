@@ -22,7 +22,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -30,6 +29,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+
+from conftest import LISTENING, METRICS_ON, held_port, wait_for_line
 
 REPO = Path(__file__).resolve().parents[1]
 K8S = REPO / "deploy" / "k8s"
@@ -211,12 +212,6 @@ def compose_env(svc: dict) -> dict[str, str]:
     return {k: str(v) for k, v in env.items()}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 # --------------------------------------------------------------------------- kustomize
 
 
@@ -357,7 +352,6 @@ def test_overlays_differ_from_base_only_in_settings_and_resources():
 
 def test_env_and_flags_are_real_cli_flags():
     """Every RLPS_* variable and --flag in the manifests names a flag of that subcommand."""
-    pytest.importorskip("rlps.worker.cli")
     flags = {sub: cli_flags(sub) for sub in ("server", "worker")}
     checked = 0
     sources = []
@@ -610,21 +604,32 @@ def wait_rounds(addr: str, cluster: Cluster, rounds: int, workers: int, timeout:
 
 
 def run_and_check(tmp_path: Path, server_cmd, server_env, worker_cmd, worker_envs, ckpt_dir: str):
-    """Starts the server and workers as given (only ports, hosts and the checkpoint path replaced)."""
-    grpc_port, metrics_port = free_port(), free_port()
+    """Starts the server and workers as given (only ports, hosts and the checkpoint path replaced).
+
+    Ports: the server's gRPC binds port 0 and each worker's /metrics any free port (-1); both
+    print the port they got. The server's /metrics cannot be asked for any port (0 is "off"):
+    its port is held (conftest.held_port) until the server listens on it."""
     ckpt = tmp_path / "checkpoints"
     ckpt.mkdir()
-    server_env = {**server_env, "RLPS_PORT": str(grpc_port), "RLPS_METRICS_PORT": str(metrics_port),
-                  "RLPS_HOST": "127.0.0.1"}
     server_cmd = [a.replace(ckpt_dir, str(ckpt)) for a in server_cmd]
     cluster = Cluster(tmp_path)
     try:
-        cluster.start("server", entry(server_cmd), server_env)
+        with held_port() as metrics_port:
+            server_env = {**server_env, "RLPS_PORT": "0", "RLPS_METRICS_PORT": str(metrics_port),
+                          "RLPS_HOST": "127.0.0.1"}
+            proc = cluster.start("server", entry(server_cmd), server_env)
+            started = wait_for_line(tmp_path / "server.log", LISTENING + ", " + METRICS_ON, proc)
+        grpc_port = int(started.group(1))
+        assert int(started.group(2)) == metrics_port
+        workers = []
         for i, env in enumerate(worker_envs):
             host = env["RLPS_SERVER"].rpartition(":")[0]
-            env = {**env, "RLPS_SERVER": f"127.0.0.1:{grpc_port}", "RLPS_METRICS_PORT": str(free_port())}
             assert host in ("rlps-server", "parameter-server")
-            cluster.start(f"worker{i}", entry(worker_cmd), env)
+            assert env["RLPS_METRICS_PORT"] not in ("", "0"), "the manifest's workers serve no /metrics"
+            env = {**env, "RLPS_SERVER": f"127.0.0.1:{grpc_port}", "RLPS_METRICS_PORT": "-1"}
+            workers.append(cluster.start(f"worker{i}", entry(worker_cmd), env))
+        worker_metrics = [int(wait_for_line(tmp_path / f"worker{i}.log", METRICS_ON, p).group(1))
+                          for i, p in enumerate(workers)]
         t0 = time.monotonic()
         st = wait_rounds(f"127.0.0.1:{grpc_port}", cluster, rounds=2, workers=len(worker_envs), timeout=240,
                          token=server_env.get("RLPS_TOKEN") or None)
@@ -639,6 +644,9 @@ def run_and_check(tmp_path: Path, server_cmd, server_env, worker_cmd, worker_env
 
         text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
         assert "rlps_rounds_total" in text
+        for port in worker_metrics:  # every worker serves its own /metrics
+            text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+            assert "rlps_worker_pushes_total" in text
     finally:
         cluster.stop()
 
@@ -646,7 +654,6 @@ def run_and_check(tmp_path: Path, server_cmd, server_env, worker_cmd, worker_env
 @pytest.mark.timeout(420)
 def test_k8s_manifests_run_as_written(tmp_path):
     """dev overlay: the StatefulSet's and the Deployment's container, as rendered."""
-    pytest.importorskip("rlps.worker.cli")
     docs = kustomize("overlays/dev")
     server = find(docs, "StatefulSet", "rlps-server")
     workers = find(docs, "Deployment", "rlps-worker")
@@ -662,7 +669,6 @@ def test_k8s_manifests_run_as_written(tmp_path):
 @pytest.mark.timeout(420)
 def test_compose_services_run_as_written(tmp_path):
     """docker-compose.yml with its defaults: parameter-server and worker x replicas."""
-    pytest.importorskip("rlps.worker.cli")
     services = compose_services()
     server, worker = services["parameter-server"], services["worker"]
     vols = {v.split(":")[1]: v.split(":")[0] for v in server["volumes"]}

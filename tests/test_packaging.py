@@ -14,18 +14,21 @@ tests/test_compose_docker.py checks there that the extras are really absent.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
 import time
 import tomllib
+import urllib.request
 from pathlib import Path
 
 import pytest
+
+from conftest import LISTENING, METRICS_ON, held_port, wait_for_line
 
 REPO = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
@@ -81,12 +84,6 @@ def dist_name(req: str) -> str:
 def run_blocked(code: str, *, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", PRELUDE + textwrap.dedent(code)], capture_output=True, text=True,
                           timeout=timeout, cwd=REPO, **kw)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # --------------------------------------------------------------------------- pyproject.toml
@@ -172,8 +169,11 @@ def test_cli_help_without_the_extras(argv):
 @pytest.mark.timeout(180)
 def test_server_runs_rounds_without_the_extras(tmp_path):
     """A server, `rlps health`, `rlps status` and a client (linear regression) with the extras blocked."""
-    port, metrics = free_port(), free_port()
-    argv = ["server", "--host", "127.0.0.1", "--port", str(port), "--metrics-port", str(metrics),
+    # Ports: gRPC on port 0, read from the server's start line; --metrics-port takes no "any
+    # port" (0 is off), so that one is held (conftest.held_port) until the server listens on it.
+    hold = contextlib.ExitStack()
+    metrics = hold.enter_context(held_port())
+    argv = ["server", "--host", "127.0.0.1", "--port", "0", "--metrics-port", str(metrics),
             "--workers", "1", "--aggregator", "avg", "--optimizer", "sgd", "--lr", "0.1",
             "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-interval", "1", "--round-log", str(tmp_path / "rounds.jsonl")]
     helptext = run_blocked("from rlps.cli import main\ntry:\n    main(['server', '--help'])\nexcept SystemExit:\n"
@@ -185,6 +185,10 @@ def test_server_runs_rounds_without_the_extras(tmp_path):
     server = subprocess.Popen([sys.executable, "-c", PRELUDE + f"from rlps.cli import main\nsys.exit(main({argv!r}))"],
                               stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path, start_new_session=True)
     try:
+        with hold:
+            started = wait_for_line(tmp_path / "server.log", LISTENING + ", " + METRICS_ON, server, timeout=60)
+        port = int(started.group(1))
+        assert int(started.group(2)) == metrics
         deadline = time.monotonic() + 60
         while True:
             h = run_blocked(f"from rlps.cli import main\nsys.exit(main(['health', '--addr', '127.0.0.1:{port}']))",
@@ -220,6 +224,8 @@ def test_server_runs_rounds_without_the_extras(tmp_path):
                         env=env)
         assert s.returncode == 0 and '"barrier_size": 1' in s.stdout, s.stdout + s.stderr
         assert list((tmp_path / "ckpt").glob("*.safetensors")), "no checkpoint written"
+        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics}/metrics", timeout=5).read().decode()
+        assert "rlps_rounds_total 5.0" in text, text[-2000:]  # prometheus-client is part of the core
         assert (tmp_path / "rounds.jsonl").read_text().count("\n") >= 5
         for p in (h, c, s):  # the client and the CLI's health/status do not even look
             assert "blocked names looked up" not in p.stderr, p.stderr

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime
 import json
 import logging
@@ -20,7 +21,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from rlps import ParameterServerClient
-from conftest import clients, model, scrape, weights_bytes
+from conftest import clients, held_port, model, scrape, weights_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -224,22 +225,21 @@ def test_fast_chunk_codec_is_wire_compatible(make_server):
 def test_client_recovers_when_the_server_resumes_from_an_older_checkpoint(tmp_path):
     """Server restarted from a checkpoint behind the live version: the client re-joins, its
     push is refused as from the future (reason in the status), and a pull takes the latest."""
-    import socket
-
     from rlps.client import StalePushError
     from rlps.server.app import ServerConfig, ServerHandle
     from rlps.server.core import Settings
 
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        port = sk.getsockname()[1]
-
-    def server(resume: bool) -> ServerHandle:
-        return ServerHandle(ServerConfig(Settings(barrier_size=1, aggregator="sum"), host="127.0.0.1", port=port,
-                                         checkpoint_dir=str(tmp_path), checkpoint_interval=2, resume=resume)).start()
+    def server(resume: bool, port: int = 0) -> ServerHandle:
+        """A server on `port`; a restart on the port of the one just stopped holds that port
+        from now until it listens again (its start takes seconds), so nothing else takes it."""
+        with held_port(port=port) if port else contextlib.nullcontext():
+            return ServerHandle(ServerConfig(Settings(barrier_size=1, aggregator="sum"), host="127.0.0.1",
+                                             port=port, checkpoint_dir=str(tmp_path), checkpoint_interval=2,
+                                             resume=resume)).start()
 
     init = model()
-    a = server(False)
+    a = server(False)  # port 0: any free port; the restarts below take the same one
+    port = a.server.port
     c = ParameterServerClient(a.address, name="w", timeout=10, pull_timeout=10, retries=6)
     c.join(init)
     c.propose_initial(init)
@@ -248,7 +248,7 @@ def test_client_recovers_when_the_server_resumes_from_an_older_checkpoint(tmp_pa
         c.pull(v + 1)
     a.server.checkpointer = None  # crash-like stop: no final checkpoint, the latest on disk is version 2
     a.stop()
-    b = server(True)
+    b = server(True, port)
     try:
         assert b.call(lambda: b.core.version) == 2
         # Push path: re-joined on NOT_FOUND, then refused with a machine-readable reason.
@@ -259,7 +259,7 @@ def test_client_recovers_when_the_server_resumes_from_an_older_checkpoint(tmp_pa
     finally:
         b.server.checkpointer = None
         b.stop()
-    d = server(True)
+    d = server(True, port)
     try:
         # Pull path: waiting for a version the resumed server will never reach; the pull
         # is refused as an unknown worker, re-joins and takes the latest.

@@ -6,7 +6,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,16 +21,11 @@ from rlps.worker.envs import OBS_NORM_COUNT, OBS_NORM_SUM, make_env
 from rlps.worker.nets import build_policy
 from rlps.worker.ppo import DIAGNOSTICS, PPOConfig
 from rlps.worker.worker import Worker, WorkerConfig
+from conftest import METRICS_ON, wait_for_line
 
 # Short rollouts keep every case to a few seconds; the rule itself (>= 2 episodes
 # AND >= min_steps) is unchanged.
 FAST = dict(min_steps=200, min_episodes=2, epochs=2)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run_workers(server, n: int, *, names=None, timeout: float = 120, ppo: dict | None = None, **cfg) -> list[Worker]:
@@ -143,9 +137,9 @@ def test_fedavg_pushes_parameters(make_server, tmp_path):
 def test_metrics_endpoint(make_server, tmp_path):
     log = tmp_path / "rounds.jsonl"
     s = make_server(workers=1, aggregator="avg", barrier_timeout=60, round_log=str(log))
-    port = free_port()
-    (w,) = run_workers(s, 1, env_id="CartPole-v1", metrics_port=port, max_rounds=2)
-    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    (w,) = run_workers(s, 1, env_id="CartPole-v1", metrics_port=-1, max_rounds=2)  # -1: any free port
+    assert w.metrics_port and w.metrics_port > 0
+    text = urllib.request.urlopen(f"http://127.0.0.1:{w.metrics_port}/metrics", timeout=5).read().decode()
     samples = {x.name: x.value for fam in text_string_to_metric_families(text) for x in fam.samples if not x.labels}
     assert samples["rlps_worker_env_steps_total"] == w.env_steps
     assert samples["rlps_worker_steps_per_second"] > 0
@@ -196,9 +190,9 @@ def test_stale_push_pulls_the_latest_and_goes_on(make_server):
     assert s.call(s.core.status).stragglers_dropped >= 1
 
 
-def _spawn(address: str, name: str, log) -> subprocess.Popen:
+def _spawn(address: str, name: str, log, *args: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "rlps.worker", "--server", address, "--name", name, "--env", "CartPole-v1",
-           "--min-steps", "200", "--epochs", "2", "--pull-timeout", "60"]
+           "--min-steps", "200", "--epochs", "2", "--pull-timeout", "60", *args]
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
@@ -210,21 +204,32 @@ def _wait(cond, timeout: float, what: str) -> None:
 
 
 def test_killed_worker_restarts_under_its_name_and_the_run_carries_on(make_server, tmp_path):
-    s = make_server(workers=2, aggregator="l-weighted", barrier_timeout=60)
+    rounds = tmp_path / "rounds.jsonl"
+    s = make_server(workers=2, aggregator="l-weighted", barrier_timeout=60, round_log=str(rounds))
     status = lambda: s.call(s.core.status)  # noqa: E731
     logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("w0", "w1", "w1b")}
-    procs = {n: _spawn(s.address, n, logs[n]) for n in ("w0", "w1")}
+    procs = {"w0": _spawn(s.address, "w0", logs["w0"], "--metrics-port", "-1"), "w1": _spawn(s.address, "w1", logs["w1"])}
     try:
         _wait(lambda: status().rounds_completed >= 4, 60, "4 rounds")
+        # `--metrics-port -1`: the worker binds any free port and says which
+        port = int(wait_for_line(tmp_path / "w0.log", METRICS_ON, procs["w0"], timeout=10).group(1))
+        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+        assert "rlps_worker_pushes_total" in text
         index = {w.name: w.worker_index for w in status().workers}
         procs["w1"].send_signal(signal.SIGKILL)
         procs["w1"].wait(10)
-        r_kill = status().rounds_completed
-        time.sleep(1.0)
-        # the barrier waits for the killed worker (still a member, not dropped: 60 s timeout)
-        assert status().rounds_completed <= r_kill + 1
+
+        def w0_waits_for_w1() -> int | None:  # the open round holds w0's push and nothing of w1
+            c = s.core  # (w0 folds at once or after w1's turn: their indices depend on who joined first)
+            return c.version if "w0" in c.arrivals and "w1" not in c.arrivals and not c.round.closing else None
+
+        _wait(lambda: s.call(w0_waits_for_w1) is not None, 60, "w0's push in a round without w1")
+        open_round = s.call(w0_waits_for_w1)
         procs["w1"] = _spawn(s.address, "w1", logs["w1b"])
-        _wait(lambda: status().rounds_completed >= r_kill + 6, 60, "rounds after the restart")
+        _wait(lambda: status().rounds_completed >= open_round + 6, 60, "rounds after the restart")
+        # the round open while w1 was dead waited for it (still a member, not dropped: 60 s timeout)
+        rec = next(r for r in map(json.loads, rounds.read_text().splitlines()) if r["round"] == open_round)
+        assert sorted(x["id"] for x in rec["workers"]) == ["w0", "w1"] and not rec["timed_out"], rec
         st = status()
         assert {w.name: w.worker_index for w in st.workers} == index  # same identity, no third member
         assert st.stragglers_dropped == 0
@@ -262,6 +267,17 @@ def test_cli_flags_read_their_defaults_from_the_environment(monkeypatch):
     assert (cfg.server, cfg.env_id, cfg.env_kwargs, cfg.seed) == ("ps:6000", "LunarLander-v3", {"continuous": True}, 9)
     assert (cfg.ppo.epochs, cfg.ppo.lr, cfg.ppo.norm_adv, cfg.ppo.minibatches) == (3, 0.01, False, 2)
     assert cfg.metrics_port == 0 and "metrics_port" not in vars(p.parse_args([]))
+    # --metrics-port: a port, 0 (off) or -1 / auto (any free port), also from RLPS_METRICS_PORT
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    for value, port in (("9100", 9100), ("0", 0), ("-1", -1), ("auto", -1), ("AUTO", -1)):
+        assert worker_config_from_args(p.parse_args(["--metrics-port", value])).metrics_port == port, value
+    with pytest.raises(SystemExit):
+        p.parse_args(["--metrics-port", "-2"])
+    monkeypatch.setenv("RLPS_METRICS_PORT", "auto")
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert worker_config_from_args(p.parse_args([])).metrics_port == -1
     # the command line wins over the environment
     assert worker_config_from_args(p.parse_args(["--epochs", "5"])).ppo.epochs == 5
     # every flag is documented

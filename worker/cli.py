@@ -10,20 +10,44 @@ calls ``add_arguments``, ``check`` and ``run``; ``rlps train`` uses
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 from collections.abc import Container
 from dataclasses import fields
 from typing import Any
 
-from rlps.cli.flags import PPO_FLAGS, WORKER_CLIENT, UsageError, one_line, worker_training
+from rlps.cli.flags import PPO_FLAGS, WORKER_CLIENT, Group, UsageError, one_line, port, worker_training
 from rlps.worker.ppo import PPOConfig
 from rlps.worker.worker import Worker, WorkerConfig
+
+#: ``--metrics-port`` values that ask for any free port (the kernel picks it; the worker prints it).
+ANY_PORT = ("-1", "auto")
+
+
+def metrics_port(text: str) -> int:
+    """--metrics-port: a port number, 0 (off), or -1 / auto: any free port (returned as -1)."""
+    if str(text).strip().lower() in ANY_PORT:
+        return -1
+    try:
+        return port(text)
+    except argparse.ArgumentTypeError as e:
+        raise argparse.ArgumentTypeError(f"{e} (or -1 / auto: any free port)") from None
+
+
+#: The worker's connection flags, with --metrics-port taking -1 / auto as well as a port:
+#: a test or a host running several workers asks for any free port and reads the one
+#: bound from the worker's line ``rlps worker metrics on :PORT``, instead of guessing a
+#: free port that another process may bind first.
+WORKER_CONNECTION = Group(WORKER_CLIENT.title, tuple(
+    dataclasses.replace(f, type=metrics_port, help="serve the worker's Prometheus metrics on this port (0: off; "
+                        "-1 or auto: any free port); once bound the worker prints 'rlps worker metrics on :PORT'")
+    if f.flag == "--metrics-port" else f for f in WORKER_CLIENT.flags))
 
 
 def add_arguments(parser: argparse.ArgumentParser, exclude: Container[str] = ()) -> None:
     """Add the worker's flags to ``parser`` (skipping the flags or dests in ``exclude``)."""
-    WORKER_CLIENT.add(parser, exclude=exclude)
+    WORKER_CONNECTION.add(parser, exclude=exclude)
     worker_training().add(parser, exclude=exclude)
 
 

@@ -33,6 +33,12 @@ with the next epoch of the same rollout (PPO's ratio and clip keep that
 sound). SIGTERM / SIGINT: leave the run (the barrier stops waiting for it) and
 exit 0.
 
+Metrics: ``metrics_port`` > 0 serves ``/metrics`` on that port, -1 on any free port
+the kernel picks (tests, several workers on one host), 0 not at all. Once bound,
+the worker prints ``rlps worker metrics on :PORT`` (also with ``quiet``; the bound
+port is ``Worker.metrics_port``), so whoever started it reads the port instead of
+guessing a free one.
+
 Seeds: the network is initialised from the RUN seed (every worker proposes the
 same initial weights); the environment and the sampling/minibatch generator are
 seeded from ``numpy.random.SeedSequence([run_seed, worker_index])``.
@@ -87,7 +93,7 @@ class WorkerConfig:
     seed: int | None = None          # None: the server's run seed
     obs_norm: str = "auto"           # auto (on for MuJoCo) | on | off
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    metrics_port: int = 0
+    metrics_port: int = 0            # 0: no /metrics; -1: any free port (printed once bound)
     token: str | None = None
     tls_ca: str | None = None
     tls_cert: str | None = None
@@ -151,10 +157,12 @@ class WorkerMetrics:
             if name in self.ppo:
                 self.ppo[name].set(v)
 
-    def serve(self, port: int) -> None:
+    def serve(self, port: int) -> int:
+        """Serve /metrics on `port` (0: any free port); return the port bound."""
         from prometheus_client import start_http_server
 
-        start_http_server(port, registry=self.registry)
+        server, _ = start_http_server(port, registry=self.registry)
+        return server.server_port
 
 
 def worker_seeds(run_seed: int, index: int) -> tuple[int, int]:
@@ -168,6 +176,7 @@ class Worker:
         self.cfg = cfg
         self.log = log or (lambda s: None if cfg.quiet else print(s, flush=True))
         self.metrics = WorkerMetrics()
+        self.metrics_port: int | None = None  # the port /metrics is served on, once bound
         self.rounds = 0
         self.last_reward = 0.0       # reported when a rollout finished no episode
         self.pending_steps = 0       # env steps not yet reported in an accepted push
@@ -213,7 +222,9 @@ class Worker:
                 client.cancel()
 
         if cfg.metrics_port:
-            self.metrics.serve(cfg.metrics_port)
+            self.metrics_port = self.metrics.serve(max(cfg.metrics_port, 0))  # -1: the kernel picks
+            # One parseable line, whatever cfg.quiet: the port may have been picked just now.
+            print(f"rlps worker metrics on :{self.metrics_port}", flush=True)
 
         env = make_env(cfg.env_id, cfg.env_kwargs, None)
         norm = ObsNorm(int(np.prod(env.observation_space.shape))) if cfg.use_obs_norm() else None
