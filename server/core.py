@@ -341,21 +341,29 @@ class ParameterServerCore:
             if segment is not None:
                 await self._expect_no_data(data)
                 await self._wait(arrival.turn)
-                await self._offload(self._validate_and_fold, specs, segment, arrival)
+                work = (self._validate_and_fold, specs, segment, arrival)
             else:
                 buffer = await self._stage(arrival)
                 payload = await self._receive(specs, data, header.total_bytes, buffer)
                 await self._wait(arrival.turn)
-                await self._offload(self._fold, specs, payload, arrival)
+                work = (self._fold, specs, payload, arrival)
         except BaseException:
-            if self.round.arrivals.get(member.worker_id) is arrival:
-                del self.round.arrivals[member.worker_id]
-            arrival.done.set_result(False)
-            self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
-            self._unstage(arrival, buffer)
-            self._wake_turns()
-            self._close_soon()
+            self._abandon(arrival, buffer)
             raise
+        # From here the push is committed: a fold in a thread cannot be stopped, so the fold
+        # and its bookkeeping run to the end even if this handler is cancelled (a retry then
+        # finds the push in and is acknowledged as a duplicate, never folded twice).
+        commit = asyncio.ensure_future(self._commit(work, arrival, buffer, version))
+        commit.add_done_callback(_retrieved)
+        return await asyncio.shield(commit)
+
+    async def _commit(self, work: tuple, arrival: Arrival, buffer: bytearray | None, version: int) -> Ack:
+        try:
+            await self._offload(*work)
+        except BaseException:
+            self._abandon(arrival, buffer)
+            raise
+        member = arrival.member
         arrival.folded = True
         member.last_push_at = time.monotonic()
         arrival.lag = member.last_push_at - self.round.first_push
@@ -367,6 +375,16 @@ class ParameterServerCore:
         self._wake_turns()
         self._close_soon()
         return self._ack(version)
+
+    def _abandon(self, arrival: Arrival, buffer: bytearray | None) -> None:
+        """A push that failed or was cut off before its fold: it leaves the round unchanged."""
+        if self.round.arrivals.get(arrival.member.worker_id) is arrival:
+            del self.round.arrivals[arrival.member.worker_id]
+        arrival.done.set_result(False)
+        self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
+        self._unstage(arrival, buffer)
+        self._wake_turns()
+        self._close_soon()
 
     async def _push_initial(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> Ack:
         if header.version != 0:
@@ -847,6 +865,13 @@ class ParameterServerCore:
         """Wait for background work (checkpoint writes) to finish."""
         if self._background:
             await asyncio.gather(*list(self._background), return_exceptions=True)
+
+
+def _retrieved(task: asyncio.Future) -> None:
+    """Mark a commit's outcome as seen: its handler may have gone (the refusal it raised was
+    for that handler alone, and the round has been cleaned up)."""
+    if not task.cancelled():
+        task.exception()
 
 
 def _after_release(job: Callable[[], None], version: int) -> None:

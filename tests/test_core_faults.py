@@ -146,9 +146,6 @@ def test_pull_of_an_unknown_worker_is_refused():
     asyncio.run(main())
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="core bug: a push cancelled while its fold runs in a thread (models >= 1 MiB) is "
-                          "folded, but forgotten, so its retry folds again; for server/core.py to fix")
 def test_push_cancelled_during_a_threaded_fold_is_counted_once():
     """Large models fold in a worker thread; the push's handler is cancelled (its client went
     away) while that thread folds. The thread cannot be stopped, so the push must count as
