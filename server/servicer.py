@@ -43,6 +43,36 @@ STATUS: dict[type[errors.Refused], grpc.StatusCode] = {
 }
 
 
+class Undecodable:
+    """A request message whose bytes do not parse. gRPC ends a call whose deserializer
+    raises with UNKNOWN, which the contract does not document; the deserializers of
+    `handlers` return this instead, and the method refuses it as INVALID_ARGUMENT
+    (reason `malformed`) like any other malformed request."""
+
+    __slots__ = ("error",)
+
+    def __init__(self, error: str):
+        self.error = error
+
+
+def _tolerant(decode):
+    """A request deserializer that returns Undecodable instead of raising."""
+    def parse(data: bytes):
+        try:
+            return decode(data)
+        except Exception as e:  # protobuf's DecodeError, and anything a corrupt message may raise
+            return Undecodable(f"{type(e).__name__}: {e}")
+
+    return parse
+
+
+def _decoded(msg):
+    """The request itself, or the refusal of one that did not parse."""
+    if isinstance(msg, Undecodable):
+        raise errors.InvalidUpdate(f"malformed message: {msg.error}", "malformed")
+    return msg
+
+
 def status_of(e: errors.Refused) -> grpc.StatusCode:
     for cls in type(e).__mro__:
         if cls in STATUS:
@@ -94,15 +124,18 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
 
     # ------------------------------------------------------------------- calls
     async def Join(self, request: pb.JoinRequest, context) -> pb.JoinResponse:
+        request = _decoded(request)
         joined = self.core.join(request.name, request.tensors,
                                 request.shm_probe if request.HasField("shm_probe") else None, request.shm_token)
         return joined_proto(joined, self.core)
 
     async def Leave(self, request: pb.LeaveRequest, context) -> pb.LeaveResponse:
+        request = _decoded(request)
         self.core.leave(request.worker_id)
         return pb.LeaveResponse()
 
     async def GetStatus(self, request: pb.StatusRequest, context) -> pb.StatusResponse:
+        _decoded(request)
         return status_proto(self.core.status(), self.core)
 
     async def PushGradient(self, request_iterator: AsyncIterator[pb.PushChunk], context) -> pb.PushResponse:
@@ -115,6 +148,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         except StopAsyncIteration:
             raise errors.InvalidUpdate("empty push stream: the first message must be a PushHeader",
                                        "no_header") from None
+        first = _decoded(first)
         if chunk_data(first) is not None or first.WhichOneof("payload") != "header":
             raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
 
@@ -137,12 +171,13 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             return None
         except asyncio.TimeoutError:
             raise errors.HeaderTimeout(f"push stalled: no data for {limit:g} s") from None
-        chunk = chunk_data(msg)
+        chunk = chunk_data(_decoded(msg))
         if chunk is None:
             raise errors.InvalidUpdate("a second header inside one push", "invalid")
         return chunk
 
     async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
+        request = _decoded(request)
         released = await self.core.released_version(request.min_version, request.worker_id)
         async for item in self._weights(released, request, _pull_chunk, b"pull"):
             yield item
@@ -208,6 +243,11 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                     msg = await stream.__anext__()
                 except StopAsyncIteration:
                     return
+                if isinstance(msg, Undecodable):  # refused like an unknown kind: the session goes on
+                    e = errors.InvalidUpdate(f"malformed message: {msg.error}", "malformed")
+                    self.calls.reject(e.reason)
+                    yield _session_error(e)
+                    continue
                 kind = msg.WhichOneof("payload") if chunk_data(msg) is None else "data"
                 if kind == "push":
                     yield await self._session_push(msg.push, stream)
@@ -321,21 +361,21 @@ def handlers(servicer: ParameterServerServicer) -> dict[str, grpc.RpcMethodHandl
     """
     return {
         "Join": grpc.unary_unary_rpc_method_handler(
-            servicer.Join, request_deserializer=pb.JoinRequest.FromString,
+            servicer.Join, request_deserializer=_tolerant(pb.JoinRequest.FromString),
             response_serializer=pb.JoinResponse.SerializeToString),
         "Leave": grpc.unary_unary_rpc_method_handler(
-            servicer.Leave, request_deserializer=pb.LeaveRequest.FromString,
+            servicer.Leave, request_deserializer=_tolerant(pb.LeaveRequest.FromString),
             response_serializer=pb.LeaveResponse.SerializeToString),
         "GetStatus": grpc.unary_unary_rpc_method_handler(
-            servicer.GetStatus, request_deserializer=pb.StatusRequest.FromString,
+            servicer.GetStatus, request_deserializer=_tolerant(pb.StatusRequest.FromString),
             response_serializer=pb.StatusResponse.SerializeToString),
         "PushGradient": grpc.stream_unary_rpc_method_handler(
-            servicer.PushGradient, request_deserializer=chunk_decoder(pb.PushChunk),
+            servicer.PushGradient, request_deserializer=_tolerant(chunk_decoder(pb.PushChunk)),
             response_serializer=pb.PushResponse.SerializeToString),
         "PullWeights": grpc.unary_stream_rpc_method_handler(
-            servicer.PullWeights, request_deserializer=pb.PullRequest.FromString,
+            servicer.PullWeights, request_deserializer=_tolerant(pb.PullRequest.FromString),
             response_serializer=encode_chunk),
         "Session": grpc.stream_stream_rpc_method_handler(
-            servicer.Session, request_deserializer=chunk_decoder(pb.SessionRequest),
+            servicer.Session, request_deserializer=_tolerant(chunk_decoder(pb.SessionRequest)),
             response_serializer=encode_chunk),
     }
