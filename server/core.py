@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, Sequence
@@ -51,6 +52,7 @@ from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
 log = logging.getLogger("rlps.server")
 
 _KINDS = {"gradient": pb.GRADIENT, "parameters": pb.PARAMETERS}
+_KNOWN_KINDS = frozenset(pb.UpdateKind.values())
 #: Models below this size are merged and stepped on the event loop (well under a
 #: millisecond); larger ones in a thread so that health checks and metrics stay responsive.
 _INLINE_STEP_BYTES = 1 << 20
@@ -296,6 +298,9 @@ class ParameterServerCore:
             raise errors.InvalidUpdate(metrics, "invalid_metrics")
         if header.data:
             data = _inline(header.data, data)
+        if header.kind not in _KNOWN_KINDS:
+            raise errors.InvalidUpdate(f"unknown update kind {header.kind}: GRADIENT, PARAMETERS or INITIAL",
+                                       "wrong_kind")
         if header.kind == pb.INITIAL:
             return await self._push_initial(header, data)
         if header.kind != _KINDS[self.kind]:
@@ -746,17 +751,23 @@ class ParameterServerCore:
     def set_layout(self, specs: list[Spec]) -> None:
         """The run's tensors. A buffered rule first checks that the barrier's k updates fit in
         --max-buffer-bytes (refused with reason buffer_too_large; nothing is changed then)."""
-        if self.rule.buffered:  # nothing is changed when the buffer would be too large
-            try:
+        _check_fits(specs)
+        try:  # nothing is changed when the sums or the buffer cannot be had
+            if self.rule.buffered:
                 sums = RoundBuffer(specs, self.settings.barrier_size, self.settings.max_buffer_bytes,
                                    self.rule.name)
-            except BufferTooLarge as e:
-                raise errors.InvalidUpdate(str(e), "buffer_too_large") from None
+            else:
+                sums = RoundSums(specs, weighted=self.rule.scored)
+        except BufferTooLarge as e:
+            raise errors.InvalidUpdate(str(e), "buffer_too_large") from None
+        except MemoryError:
+            raise errors.InvalidUpdate("the layout's round sums do not fit in this server's memory",
+                                       "layout_too_large") from None
         self.model.set_layout(specs)
         self._accepted_layouts = {}
         self._last_layout = None
         self._plans: dict[tuple, list] = {}
-        self.sums = sums if self.rule.buffered else RoundSums(specs, weighted=self.rule.scored)
+        self.sums = sums
         nbytes = sum(s.nbytes for s in specs)
         self._staging_free = []
         self._staging_limit = max(2, self.settings.staging_bytes // max(nbytes, 1))
@@ -865,6 +876,25 @@ class ParameterServerCore:
         """Wait for background work (checkpoint writes) to finish."""
         if self._background:
             await asyncio.gather(*list(self._background), return_exceptions=True)
+
+
+#: A layout of nbytes holds about this many copies of the model: weights, float64 S0 and S1
+#: (2 x each), two released slots and at least two staging buffers.
+_COPIES_PER_MODEL = 9
+
+
+def _check_fits(specs: list[Spec]) -> None:
+    """Refuse a layout this machine cannot hold, before anything is allocated (a Join may
+    name any shape; allocating first would fail late or page the host to death)."""
+    nbytes = sum(s.nbytes for s in specs)
+    try:
+        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError):
+        return
+    if nbytes * _COPIES_PER_MODEL > physical:
+        raise errors.InvalidUpdate(
+            f"a model of {nbytes} bytes needs about {_COPIES_PER_MODEL}x that in the server; this machine has "
+            f"{physical} bytes of memory", "layout_too_large")
 
 
 def _retrieved(task: asyncio.Future) -> None:

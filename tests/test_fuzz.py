@@ -174,9 +174,6 @@ def test_undecodable_messages_are_refused_as_invalid_argument(token_server, meth
     assert scrape(s)["rlps_rejected_requests_total{reason=malformed}"] == 2
 
 
-@pytest.mark.xfail(strict=True, reason="server/core.py: the first Join fixes the layout before the round sums are "
-                                       "allocated; a huge shape raises MemoryError (UNKNOWN) and leaves the run with "
-                                       "that layout, so every later Join is refused")
 def test_join_with_a_huge_layout_is_refused_and_harmless(make_server):
     s = make_server(workers=1, aggregator="sum")
     stub = pb_grpc.ParameterServerStub(grpc.insecure_channel(s.address))
@@ -187,8 +184,6 @@ def test_join_with_a_huge_layout_is_refused_and_harmless(make_server):
     stub.Join(pb.JoinRequest(name="ok", tensors=[pb.TensorSpec(name="x", dtype=pb.FLOAT32, shape=[3])]), timeout=10)
 
 
-@pytest.mark.xfail(strict=True, reason="server/core.py: the wrong_kind message calls pb.UpdateKind.Name(kind), "
-                                       "which raises ValueError for an undefined enum value: UNKNOWN")
 def test_push_with_an_undefined_update_kind_is_invalid_argument(token_server):
     s, ch = token_server
     stub = pb_grpc.ParameterServerStub(ch)
@@ -204,10 +199,10 @@ def test_push_with_an_undefined_update_kind_is_invalid_argument(token_server):
     assert e.value.code() == C.INVALID_ARGUMENT, e.value.details()
 
 
-@pytest.mark.xfail(strict=True, reason="proto/rlps/client.py: every push of a client stages its bytes in one "
-                                       "shared-memory segment; a second push from another thread overwrites it while "
-                                       "the first waits for its turn, and the server folds the second's bytes")
 def test_concurrent_shm_pushes_of_one_client(token_server):
+    """Two pushes of one shared-memory client in flight at once (a retry from another thread
+    while the first waits for its turn): the first must fold its own bytes. The client lets one
+    push at a time own its segment; the other streams its bytes."""
     s, ch = token_server
     init = fuzz.initial_weights(0)
     a = ParameterServerClient(s.address, name="a", token=fuzz.TOKEN, shm=False, session=False)
@@ -217,14 +212,29 @@ def test_concurrent_shm_pushes_of_one_client(token_server):
     a.propose_initial(init)
     assert b.info.shm, "shared memory unavailable here"
     g, other = fuzz.grads_for(0, "b", 0), fuzz.grads_for(0, "b", 7)
-    t = threading.Thread(target=lambda: b.push(0, g))  # index 1: waits for a (index 0) to fold
-    t.start()
-    time.sleep(0.3)
-    with pytest.raises(Exception):
-        b.push(7, other)  # refused (future version), but its bytes are in the segment now
+    built = threading.Event()
+    header = b._header
+
+    def header_then_signal(*args, **kw):  # the second push's bytes are staged (or not) once this returns
+        h = header(*args, **kw)
+        if kw.get("reward") == 2.0:
+            built.set()
+        return h
+
+    b._header = header_then_signal
+    first = threading.Thread(target=lambda: b.push(0, g))  # index 1: waits for a (index 0) to fold
+    first.start()
+    wait = time.monotonic() + 10
+    while b.worker_id not in s.call(lambda: set(s.core.arrivals)):
+        assert time.monotonic() < wait, "the first push never reached the server"
+        time.sleep(0.01)
+    second = threading.Thread(target=lambda: b.push(0, other, reward=2.0))  # same version: a retry
+    second.start()
+    assert built.wait(10)
     ga = fuzz.grads_for(0, "a", 0)
     a.push(0, ga)
-    t.join(10)
+    first.join(10)
+    second.join(10)
     got = a.pull(1).tensors["w"]
     a.close(), b.close()
     want = (init["w"] + np.float32(-fuzz.LR) * (ga["w"].astype(np.float64) + g["w"]).astype(np.float32))

@@ -277,7 +277,7 @@ def test_a_failed_checkpoint_write_says_the_update_was_applied(make_server, tmp_
     (c,) = clients(s, 1, init)
     g = {k: np.ones_like(v) for k, v in init.items()}
     c.exchange(0, g)
-    s.call(lambda: None)
+    asyncio.run_coroutine_threadsafe(s.core.drain(), s.loop).result(30)  # version 1's write is done
     shutil.rmtree(ck)
     ck.write_text("not a folder")  # every later write fails
     with caplog.at_level(logging.ERROR, logger="rlps.server"):

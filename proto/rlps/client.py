@@ -132,6 +132,9 @@ class ParameterServerClient:
         self.recycle = recycle
         self._session: Session | None = None
         self._session_lock = threading.Lock()  # one operation at a time on the session
+        # One push at a time owns the shared-memory push segment, until it is answered.
+        self._segment_lock = threading.Lock()
+        self._segment_owner = threading.local()
         self._fell_back = False
         self._layout: tuple | None = None
         self._watchdog: Watchdog | None = None
@@ -295,7 +298,7 @@ class ParameterServerClient:
                 if code == grpc.StatusCode.UNIMPLEMENTED and self._fell_back:
                     self._fell_back = False  # the same call again, on the plain RPCs
                     continue
-                if _reason(e) == "shm_unavailable" and self._shm_ok:
+                if _reason(e) in ("shm_unavailable", "shm_not_negotiated") and self._shm_ok:
                     log.info("server cannot map this worker's segment (%s): streaming from now on", e.details())
                     self._shm_ok = False  # the same call again, with the bytes in the stream
                     continue
@@ -482,7 +485,7 @@ class ParameterServerClient:
         if metrics:  # set on this push's copy only: the cached template never holds metrics
             header.metrics.update({str(k): float(v) for k, v in metrics.items()})
         header.total_bytes = sum(len(v) for v in views)
-        if self._shm_ok and self._stage_in_shm(views):
+        if self._shm_ok and self._claim_segment() and self._stage_in_shm(views):
             header.shm.name, header.shm.offset, header.shm.length = self._push_segment.name, 0, header.total_bytes
         elif session and header.total_bytes <= INLINE_LIMIT:
             header.data = b"".join(views)
@@ -493,6 +496,22 @@ class ParameterServerClient:
         if self._layout is None or self._layout[0] != key:
             self._layout = (key, pb.PushHeader(tensors=[s.to_proto() for s in specs]))
         return self._layout[1]
+
+    def _claim_segment(self) -> bool:
+        """The push segment for this thread's push, held until release_segment(); False while
+        another thread's push holds it (the server reads the segment before it answers), and
+        that push then streams its bytes instead."""
+        if getattr(self._segment_owner, "held", False):
+            return True  # a retry of this thread's push
+        if self._segment_lock.acquire(blocking=False):
+            self._segment_owner.held = True
+            return True
+        return False
+
+    def _release_segment(self) -> None:
+        if getattr(self._segment_owner, "held", False):
+            self._segment_owner.held = False
+            self._segment_lock.release()
 
     def _stage_in_shm(self, views: list[memoryview]) -> bool:
         """Copy a push into this client's segment (created or grown as needed)."""
@@ -552,6 +571,8 @@ class ParameterServerClient:
             if e.code == grpc.StatusCode.FAILED_PRECONDITION:
                 raise StalePushError(e.code, e.details, e.reason) from None
             raise
+        finally:
+            self._release_segment()
 
     def _unary_push(self, header: pb.PushHeader, views: list[memoryview]) -> PushResult:
         def messages() -> Iterator[pb.PushChunk | memoryview | bytes]:
@@ -620,7 +641,10 @@ class ParameterServerClient:
             return self._session_or(in_session, deadline, plain)
 
         # Not retried on DEADLINE_EXCEEDED: the deadline bounds the wait at the barrier too.
-        w = self._call(once)
+        try:
+            w = self._call(once)
+        finally:
+            self._release_segment()
         if refusal:
             e = refusal[-1]
             err = StalePushError(e.code(), e.details(), _reason(e))
