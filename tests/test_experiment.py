@@ -401,14 +401,6 @@ def test_estimate_measures_a_short_run(tmp_path, standin):
 # --------------------------------------------------------------------------- the real thing
 
 
-def _have_rlps_train() -> bool:
-    try:
-        return subprocess.run(procs.default_train_cmd() + ["--help"], capture_output=True, timeout=60).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-
-
-@pytest.mark.skipif(not _have_rlps_train(), reason="`rlps train` is not available yet")
 def test_tiny_real_grid_and_report(tmp_path):
     exp = tmp_path / "exp"
     res = run_cli([str(exp), "--env", "CartPole-v1", "--rules", "sum,l-weighted", "--seeds", "2", "--max-rounds", "4",

@@ -185,23 +185,12 @@ def test_one_rule_of_a_finished_run(tmp_path):
 # --------------------------------------------------------------------------- with the real `rlps train`
 
 
-def _have_rlps_train() -> bool:
-    try:
-        return subprocess.run(procs.default_train_cmd() + ["--help"], capture_output=True, timeout=60).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-
-
-needs_train = pytest.mark.skipif(not _have_rlps_train(), reason="`rlps train` is not available")
-
-
 def experiment_cli(args, timeout=600):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p))
     return subprocess.run([sys.executable, "-m", "rlps.experiments", "experiment", *args], env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
-@needs_train
 def test_tiny_real_grid_is_portable_and_reports_from_a_clone(tmp_path):
     """A real 2-run grid: logs packed, nothing of this machine recorded, the committed files of the
     folder moved elsewhere still report, and the runner there finds every run done."""
@@ -222,7 +211,6 @@ def test_tiny_real_grid_is_portable_and_reports_from_a_clone(tmp_path):
     assert res.returncode == 0 and "done 2, cut off (will restart) 0, to start 0" in res.stdout, res.stdout
 
 
-@needs_train
 def test_sigtermed_run_is_not_complete_and_never_reported(tmp_path):
     """`rlps train` stopped by SIGTERM writes done.json with complete false: the runner restarts it,
     the report leaves it out (and says so)."""
