@@ -342,3 +342,22 @@ def test_pulls_stream_a_few_at_a_time_and_stalled_readers_cannot_block_the_rest(
         for call in stalled:
             call.cancel()
         channel.close()
+
+
+def test_a_client_whose_shared_memory_was_dropped_falls_back_even_without_retries(make_server):
+    """Another Join under the same name without a probe turns the member's shared memory off;
+    the client's next push is refused shm_not_negotiated and must stream instead, also with
+    retries=0 (a fallback repeats the call without using a retry)."""
+    s = make_server(workers=1, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    c = ParameterServerClient(s.address, name="w1", timeout=10, retries=0, session=False)
+    c.join(init)
+    assert c.info.shm, "shared memory unavailable here"
+    c.propose_initial(init)
+    with grpc.insecure_channel(s.address) as ch:
+        pb_grpc.ParameterServerStub(ch).Join(pb.JoinRequest(name="w1"), timeout=10)
+    assert not s.call(lambda: s.core.uses_shm(c.worker_id))
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    assert c.push(0, g).round == 0
+    np.testing.assert_array_equal(c.pull(1).tensors["t0"], init["t0"] - 1.0)
+    c.close()

@@ -288,7 +288,8 @@ class ParameterServerClient:
         idempotent) and a re-join on an unknown worker."""
         delay = 0.2
         rejoined = False
-        for attempt in range(self.retries + 1):
+        attempt = 0  # counts retries only: a fallback or a re-join repeats the call without using one
+        while True:
             if self._cancelled and fn.__name__ != "_leave_once":
                 raise RlpsClientError(grpc.StatusCode.CANCELLED, "the client was cancelled")
             try:
@@ -310,6 +311,7 @@ class ParameterServerClient:
                     delay = min(delay * 2, 5.0)
                     if attempt >= 1:
                         self._connect()
+                    attempt += 1
                     continue
                 if code == grpc.StatusCode.NOT_FOUND and rejoin and not rejoined and self.worker_id:
                     log.info("server does not know %s (restarted?): joining again", self.worker_id)
@@ -321,7 +323,6 @@ class ParameterServerClient:
                         self.on_rejoin(info)
                     continue
                 raise RlpsClientError(code, e.details(), _reason(e)) from None
-        raise AssertionError("unreachable")
 
     # ----------------------------------------------------------- membership
     def join(self, tensors: Mapping[str, object] | None = None, statistics: Iterable[str] = ()) -> JoinInfo:
