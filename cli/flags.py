@@ -317,6 +317,16 @@ BARRIER = Group("barrier and aggregation", (
                                         "refused when its model's layout is set", type=byte_size, metavar="BYTES"),
 ))
 
+ASYNC = Group("asynchronous mode", (
+    Flag("--mode", "sync", "sync: one round of --workers pushes per version (the barrier); async: every push is "
+                           "applied at once, one optimizer step and one version per push (not reproducible "
+                           "across runs: the order of pushes is their arrival order)", choices=("sync", "async")),
+    Flag("--max-staleness", None, "async: refuse (too_stale) a push computed on a version more than S behind the "
+                                  "latest; unbounded when unset", type=nonneg_int, metavar="S"),
+    Flag("--async-window", None, "async: the score-weighted rules weigh a push against the scores of the last N "
+                                 "pushes, itself included (default: --workers)", type=positive_int, metavar="N"),
+))
+
 CHECKPOINTS = Group("checkpoints and logs", (
     Flag("--checkpoint-dir", None, "folder for checkpoints (safetensors); off when unset", metavar="DIR"),
     Flag("--checkpoint-interval", 10, "write a checkpoint every N rounds (and at shutdown)", type=positive_int),

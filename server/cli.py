@@ -7,14 +7,14 @@ import asyncio
 import logging
 import os
 
-from rlps.cli.flags import BARRIER, CHECKPOINTS, SERVER_TRANSPORT, CommandError, UsageError
+from rlps.cli.flags import ASYNC, BARRIER, CHECKPOINTS, SERVER_TRANSPORT, CommandError, UsageError
 from rlps.server import errors
 from rlps.server.app import ServerConfig, serve_forever
 from rlps.server.core import Settings
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    for group in (SERVER_TRANSPORT, BARRIER, CHECKPOINTS):
+    for group in (SERVER_TRANSPORT, BARRIER, ASYNC, CHECKPOINTS):
         group.add(p)
 
 
@@ -26,7 +26,10 @@ def settings_from(args: argparse.Namespace) -> Settings:
                     aggregator=args.aggregator, h=args.h, optimizer=args.optimizer, lr=args.lr, seed=args.seed,
                     header_timeout=args.header_timeout, shm=args.shm, staging_bytes=int(args.staging_mb * 2**20),
                     clip_norm=args.clip_norm, trim_fraction=args.trim_fraction, krum_f=args.krum_f,
-                    krum_m=args.krum_m, max_buffer_bytes=args.max_buffer_bytes)
+                    krum_m=args.krum_m, max_buffer_bytes=args.max_buffer_bytes,
+                    # `rlps train` has no asynchronous-mode flags: sync there.
+                    mode=getattr(args, "mode", "sync"), max_staleness=getattr(args, "max_staleness", None),
+                    async_window=getattr(args, "async_window", None))
 
 
 def config_from(args: argparse.Namespace) -> ServerConfig:

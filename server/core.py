@@ -24,6 +24,18 @@ The synchronous round (one per version):
     own (so a cancelled handler cannot interrupt it): merge (rule), optimizer
     step, release of v + 1, and every waiting pull wakes. Pushes are
     acknowledged once folded, not when the round closes.
+
+The asynchronous mode (`--mode async`) is a second barrier policy of the same core,
+not a second core: every accepted push is a one-push round. A push is staged and
+validated as in sync mode, then waits for the apply lock (pushes are applied one at
+a time, in the order their bytes finished arriving), is folded into the emptied
+sums, and closes its round at once through the same `_close` (rule, step,
+release, round log, checkpoints): one optimizer step and one new version per
+push. A push computed on a version more than `max_staleness` behind the latest is
+refused (reason `too_stale`); the score-weighted rules weigh a push against the
+scores of the last `async_window` applied pushes (itself included) instead of a
+round's. The order of concurrent pushes depends on their arrival, so async runs
+are not bit-for-bit reproducible across runs (sync runs are).
 """
 
 from __future__ import annotations
@@ -32,7 +44,8 @@ import asyncio
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 from typing import AsyncIterator, Callable, Sequence
 
 import numpy as np
@@ -87,6 +100,12 @@ class Settings:
     #: updates (k rows of the model). 1 GiB: 8 workers of a 32M-parameter float32 model,
     #: or 300 of the 750k "large" network, yet an OOM-safe bound on a small server host.
     max_buffer_bytes: int = 1 << 30
+    #: async mode: refuse a push computed on a version more than this behind the latest
+    #: (None: unbounded).
+    max_staleness: int | None = None
+    #: async mode: the score-weighted rules weigh a push against the scores of this many
+    #: latest pushes, itself included (None: barrier_size).
+    async_window: int | None = None
 
     def __post_init__(self) -> None:
         if self.barrier_size < 1:
@@ -97,9 +116,23 @@ class Settings:
             raise ValueError("--barrier-timeout must be positive")
         if self.h is not None and self.h <= 0:
             raise ValueError("--h must be positive")
-        if self.mode != "sync":
-            raise ValueError("only --mode sync is implemented")
+        if self.mode not in ("sync", "async"):
+            raise ValueError(f"--mode must be sync or async, got {self.mode!r}")
+        if self.max_staleness is not None and self.max_staleness < 0:
+            raise ValueError(f"--max-staleness must be 0 or more, got {self.max_staleness}")
+        if self.async_window is not None and self.async_window < 1:
+            raise ValueError(f"--async-window must be at least 1, got {self.async_window}")
         rule = make_rule(self.aggregator, **self.rule_options)  # fail early on an unknown rule or option
+        if self.mode == "async":
+            if rule.buffered:
+                raise ValueError(
+                    f"--aggregator {self.aggregator} is not available with --mode async: it needs a round's "
+                    f"k pushes at once; use sum, avg, r-weighted, l-weighted or their -normalized forms")
+            if rule.update_kind != "gradient":
+                raise ValueError(
+                    f"--aggregator {self.aggregator} is not available with --mode async: it averages the "
+                    f"parameters of a round's pushes; use sum, avg, r-weighted, l-weighted or their "
+                    f"-normalized forms")
         if self.clip_norm is not None and not self.clip_norm > 0:
             raise ValueError(f"--clip-norm must be positive, got {self.clip_norm}")
         if self.clip_norm is not None and rule.update_kind != "gradient":
@@ -124,6 +157,10 @@ class Settings:
     def effective_h(self) -> float:
         return float(self.h if self.h is not None else self.barrier_size)
 
+    @property
+    def effective_window(self) -> int:
+        return self.async_window if self.async_window is not None else self.barrier_size
+
 
 @dataclass
 class Member:
@@ -138,6 +175,8 @@ class Member:
     #: Same-host shared memory was negotiated at Join; the segments it pushes from.
     shm: bool = False
     segments: shm.Attached = field(default_factory=lambda: shm.Attached(limit=2))
+    #: async mode: the answer to its last applied push (repeated, as a duplicate, to a retry).
+    last_ack: Ack | None = None
 
 
 @dataclass
@@ -163,6 +202,8 @@ class Arrival:
     #: Resolved when a staging buffer is granted to a waiting push.
     stage: asyncio.Future | None = None
     staged: bool = False
+    #: async mode: latest version minus the pushed one, when the push was applied.
+    staleness: int = 0
 
 
 @dataclass
@@ -179,6 +220,8 @@ class Round:
     closes_from: int = 0
     dropped: list[str] = field(default_factory=list)
     first_push: float | None = None
+    #: The scheduled close (async pushes wait for it before they answer).
+    close_task: asyncio.Future | None = None
 
 
 class ParameterServerCore:
@@ -219,6 +262,12 @@ class ParameterServerCore:
         #: to run afterwards off the event loop (used for checkpoints).
         self.after_step: Callable[["ParameterServerCore"], Callable[[], None] | None] | None = None
         self._background: set[asyncio.Future] = set()
+        #: async mode: pushes between their header and their answer, by worker id; the
+        #: lock that applies them one at a time; the scores of the latest applied pushes.
+        self.asynchronous = settings.mode == "async"
+        self._pending: dict[str, Arrival] = {}
+        self._apply_lock = asyncio.Lock()
+        self._window: deque[float] = deque(maxlen=settings.effective_window)
 
     @property
     def version(self) -> int:
@@ -311,6 +360,8 @@ class ParameterServerCore:
             raise errors.StaleVersion("the server holds no weights yet: push INITIAL first", "not_initialized")
         specs = self._check_push_specs(header.tensors)
         version = header.version
+        if self.asynchronous:
+            return await self._push_async(member, header, data, specs, metrics)
         # A retry while an earlier attempt still streams: that attempt's outcome decides.
         while (previous := self.round.arrivals.get(member.worker_id)) is not None and not previous.folded:
             await asyncio.shield(previous.done)
@@ -381,10 +432,97 @@ class ParameterServerCore:
         self._close_soon()
         return self._ack(version)
 
+    # ------------------------------------------------------------- async policy
+    async def _push_async(self, member: Member, header: pb.PushHeader, data: AsyncIterator[bytes],
+                          specs: list[Spec], metrics: dict[str, float]) -> Ack:
+        """One push applied at once (async mode): staged and validated as in sync mode, then
+        folded and closed as a one-push round under the apply lock (arrival order)."""
+        version = header.version
+        # A retry while an earlier attempt is still in flight: that attempt's outcome decides.
+        while (previous := self._pending.get(member.worker_id)) is not None:
+            await asyncio.shield(previous.done)
+        if member.last_version == version:
+            return replace(member.last_ack, duplicate=True) if member.last_ack else self._ack(version, True)
+        self._check_staleness(version, self.released)
+        segment = self._push_segment(member, header, specs) if header.HasField("shm") else None
+        update = Update(header.reward, header.loss, header.num_samples)
+        arrival = Arrival(member, update, self.rule.score(update), header.env_steps,
+                          asyncio.get_running_loop().create_future(), metrics=metrics)
+        arrival.turn.set()  # no barrier order: the apply lock serialises
+        self._pending[member.worker_id] = arrival
+        member.active = True
+        buffer = None
+        try:
+            if segment is not None:
+                await self._expect_no_data(data)
+                work = (self._validate_and_fold, specs, segment, arrival)
+            else:
+                buffer = await self._stage(arrival)
+                payload = await self._receive(specs, data, header.total_bytes, buffer)
+                work = (self._fold, specs, payload, arrival)
+            await self._apply_lock.acquire()
+        except BaseException:
+            self._abandon(arrival, buffer)
+            raise
+        # Committed as in sync mode: the fold and the close run to the end even if this
+        # handler is cancelled (a retry then gets the answer as a duplicate).
+        commit = asyncio.ensure_future(self._commit_async(work, arrival, buffer, version))
+        commit.add_done_callback(_retrieved)
+        return await asyncio.shield(commit)
+
+    def _check_staleness(self, version: int, latest: int) -> None:
+        if version > latest:
+            raise errors.StaleVersion(f"version {version} is from the future: the latest is {latest}",
+                                      "future_version")
+        limit = self.settings.max_staleness
+        if limit is not None and latest - version > limit:
+            raise errors.StaleVersion(
+                f"too stale: version {version} is {latest - version} behind the latest ({latest}), "
+                f"more than --max-staleness {limit}; pull the latest weights", "too_stale")
+
+    async def _commit_async(self, work: tuple, arrival: Arrival, buffer: bytearray | None, version: int) -> Ack:
+        """Under the apply lock: fold into the empty sums and close the one-push round."""
+        member = arrival.member
+        try:
+            try:
+                # No close is running (the lock's previous holder waited for its own).
+                self._check_staleness(version, self.model.version)
+                arrival.staleness = self.model.version - version
+                self.round.arrivals[member.worker_id] = arrival
+                self.round.first_push = time.monotonic()
+                await self._offload(*work)
+            except BaseException:
+                self._abandon(arrival, buffer)
+                raise
+            arrival.folded = True
+            member.last_push_at = time.monotonic()
+            arrival.lag = member.last_push_at - self.round.first_push
+            member.last_version = version
+            member.pushes += 1
+            self._unstage(arrival, buffer)
+            self._observe_push(arrival)
+            self.metrics.push_staleness.observe(arrival.staleness)
+            self._window.append(arrival.score)
+            self._close_soon()
+            await self.round.close_task
+            member.last_ack = ack = Ack(round=self.model.version - 1, next_version=self.model.version)
+            if self._pending.get(member.worker_id) is arrival:
+                del self._pending[member.worker_id]
+            arrival.done.set_result(True)
+            return ack
+        finally:
+            if not arrival.done.done():  # an unexpected failure after the fold: never wedge a retry
+                if self._pending.get(member.worker_id) is arrival:
+                    del self._pending[member.worker_id]
+                arrival.done.set_result(False)
+            self._apply_lock.release()
+
     def _abandon(self, arrival: Arrival, buffer: bytearray | None) -> None:
         """A push that failed or was cut off before its fold: it leaves the round unchanged."""
         if self.round.arrivals.get(arrival.member.worker_id) is arrival:
             del self.round.arrivals[arrival.member.worker_id]
+        if self._pending.get(arrival.member.worker_id) is arrival:
+            del self._pending[arrival.member.worker_id]
         arrival.done.set_result(False)
         self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
         self._unstage(arrival, buffer)
@@ -570,7 +708,9 @@ class ParameterServerCore:
 
     def _blocking_index(self) -> int | None:
         """The lowest index whose fold the round waits for: active, not folded, and
-        (before the timeout) whether or not it has pushed yet."""
+        (before the timeout) whether or not it has pushed yet. None in async mode."""
+        if self.asynchronous:
+            return None
         best = None
         for m in self.members.values():
             if not m.active or (best is not None and m.index >= best):
@@ -604,6 +744,8 @@ class ParameterServerCore:
     def _ready_to_close(self) -> bool:
         if self.round.closing or not self.round.arrivals or any(not a.folded for a in self.round.arrivals.values()):
             return False
+        if self.asynchronous:  # a one-push round
+            return True
         active = {m.worker_id for m in self.members.values() if m.active}
         if active <= self.round.arrivals.keys() and len(self.round.arrivals) >= self._need():
             return True
@@ -635,7 +777,7 @@ class ParameterServerCore:
         """Schedule the close of a ready round; from now on the round takes no new pushes."""
         if self._ready_to_close():
             self.round.closing, self.round.closes_from = True, self.model.version
-            task = asyncio.ensure_future(self._close())
+            task = self.round.close_task = asyncio.ensure_future(self._close())
             self._background.add(task)
             task.add_done_callback(self._background.discard)
 
@@ -647,7 +789,9 @@ class ParameterServerCore:
             self._drop_stragglers_if_due()
         arrivals = sorted(self.round.arrivals.values(), key=lambda a: a.member.index)
         scores = [a.score for a in arrivals]
-        alpha, beta = self.rule.coefficients(scores, self.h)
+        # Async: a scored rule weighs the push against the window of the latest pushes' scores.
+        window = list(self._window) if self.asynchronous and self.rule.scored else scores
+        alpha, beta = self.rule.coefficients(window, self.h)
         weights = alpha * np.asarray(scores, np.float64) + beta
         # A buffered rule's (effective weights, discarded fractions), set by _step.
         self._robust = None
@@ -720,16 +864,20 @@ class ParameterServerCore:
                          reward=a.update.reward, loss=a.update.loss, num_samples=a.update.num_samples)
             for a, w in zip(arrivals, weights)]
         self.last_round_metrics = mean_metrics([a.metrics for a in arrivals])
+        workers = [{"id": a.member.worker_id, "index": a.member.index, "reward": a.update.reward,
+                    "loss": a.update.loss, "weight": float(w), "samples": a.update.num_samples,
+                    "env_steps": a.env_steps, "lag": a.lag, "metrics": a.metrics, "norm": a.norm,
+                    "clipped": a.clipped, "discarded": float(d)}
+                   for a, w, d in zip(arrivals, weights, discarded)]
+        if self.asynchronous:
+            for entry, a in zip(workers, arrivals):
+                entry["staleness"] = a.staleness
         return RoundRecord(
             round=self.model.version - 1, version=self.model.version, time=now - self._start, wall=time.time(),
             env_steps=self.counters_after_step[1], round_env_steps=round_steps,
             reward_mean=float(np.mean([a.update.reward for a in arrivals])),
             loss_mean=float(np.mean([a.update.loss for a in arrivals])), aggregator=self.rule.name,
-            workers=[{"id": a.member.worker_id, "index": a.member.index, "reward": a.update.reward,
-                      "loss": a.update.loss, "weight": float(w), "samples": a.update.num_samples,
-                      "env_steps": a.env_steps, "lag": a.lag, "metrics": a.metrics, "norm": a.norm,
-                      "clipped": a.clipped, "discarded": float(d)}
-                     for a, w, d in zip(arrivals, weights, discarded)],
+            workers=workers,
             dropped=list(self.round.dropped), timed_out=self.round.timed_out,
             clipped=[a.member.worker_id for a in arrivals if a.clipped],
             discarded=[a.member.worker_id for a, d in zip(arrivals, discarded) if d >= 1.0],

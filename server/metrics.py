@@ -18,6 +18,8 @@ _SECONDS = (0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 
 _WEIGHTS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0)
 #: L2 norms of pushes: honest PPO gradients are clipped to 0.5 by the worker; a liar's can be 1e30.
 _NORMS = (1e-4, 1e-3, 0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 100, 1e3, 1e4, 1e6, 1e9, 1e12, 1e20, 1e30)
+#: Versions a push is behind the latest (async mode).
+_STALENESS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128, 256, 1024)
 _SIGNED = (-1e5, -1e4, -1e3, -300, -100, -30, -10, -3, -1, 0, 1, 3, 10, 30, 100, 200, 300,
            500, 1e3, 3e3, 1e4, 3e4, 1e5, 3e5)
 
@@ -59,6 +61,9 @@ class ServerMetrics:
         self.push_norm = Histogram(
             "rlps_push_norm", "L2 norm of each accepted push over its parameter tensors, before --clip-norm.",
             buckets=_NORMS, registry=r)
+        self.push_staleness = Histogram(
+            "rlps_push_staleness", "Async mode: versions between the latest and the one each applied push was "
+            "computed on (0: fresh).", buckets=_STALENESS, registry=r)
         self.clipped_pushes = Counter(
             "rlps_clipped_pushes_total", "Accepted pushes --clip-norm scaled down.", registry=r)
         self.discarded_pushes = Counter(

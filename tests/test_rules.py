@@ -87,11 +87,16 @@ def test_streaming_sums_equal_the_naive_merge(name, case, seed, offset):
     alpha, beta = rule.coefficients(scores, h)
     merged = sums.merged(alpha, beta)
     w = naive_weights(name, rewards, losses, samples, h)
+    # The affine form's own conditioning: the coefficient of S0, beta + alpha * a_ref, is a
+    # float64 sum of two terms that cancel when the scores are nearly equal at a large offset
+    # (alpha ~ 1 / spread): its rounding error is about eps * (|beta| + |alpha * a_ref|).
+    c0_error = 4 * np.finfo(np.float64).eps * (abs(beta) + abs(alpha * (sums.a_ref or 0.0)))
     for s in specs:
         naive = sum(wi * g[s.name].astype(np.float64) for wi, g in zip(w, grads))
         scale = max(1.0, float(np.abs(w).sum()))
+        s0 = np.abs(sum(g[s.name].astype(np.float64) for g in grads))
         np.testing.assert_allclose(merged[s.name].astype(np.float32), naive.astype(np.float32),
-                                   rtol=1e-5, atol=1e-5 * scale)
+                                   rtol=1e-5, atol=1e-5 * scale + float(c0_error * s0.max()))
 
 
 H = 4.0
