@@ -3,6 +3,7 @@
 #
 #   docker compose up -d --build                       # server + 3 workers (CartPole-v1, l-weighted)
 #   RLPS_WORKERS=5 docker compose up -d                # 5 workers; the server's barrier waits for 5
+#   RLPS_MODE=async RLPS_ALGO=impala RLPS_LR=1e-3 docker compose up -d   # IMPALA workers, async server
 #   docker compose --profile monitoring up -d          # + Prometheus :9090 and Grafana :3000
 #   docker compose logs -f parameter-server
 #   docker compose down          # keeps the checkpoint volume; `down -v` forgets the run
@@ -49,6 +50,11 @@ services:
       RLPS_MIN_WORKERS: ${RLPS_MIN_WORKERS:-1}
       RLPS_BARRIER_TIMEOUT: ${RLPS_BARRIER_TIMEOUT:-30}
       RLPS_AGGREGATOR: ${RLPS_AGGREGATOR:-l-weighted}
+      # sync: the paper's barrier (PPO workers); async: every push applied at once (A3C,
+      # IMPALA: set RLPS_ALGO for the workers too, e.g. RLPS_MODE=async RLPS_ALGO=a3c RLPS_LR=1e-3)
+      RLPS_MODE: ${RLPS_MODE:-sync}
+      RLPS_MAX_STALENESS: ${RLPS_MAX_STALENESS:-}   # async: refuse pushes more than S versions behind
+      RLPS_LR: ${RLPS_LR:-}                          # empty: the server's default
       RLPS_SEED: ${RLPS_SEED:-0}
       RLPS_CHECKPOINT_INTERVAL: ${RLPS_CHECKPOINT_INTERVAL:-1}
       RLPS_TOKEN: ${RLPS_TOKEN:-}          # empty: no token
@@ -87,6 +93,8 @@ services:
       RLPS_NAME: "{hostname}"   # the container's hostname survives restarts: a restarted worker rejoins as itself
       RLPS_ENV: ${RLPS_ENV:-CartPole-v1}
       RLPS_NET: ${RLPS_NET:-small}
+      RLPS_ALGO: ${RLPS_ALGO:-ppo}               # ppo (sync), a3c or impala (RLPS_MODE=async)
+      RLPS_N_STEPS: ${RLPS_N_STEPS:-}            # a3c / impala segment length; empty: 20
       RLPS_METRICS_PORT: "9100"
       RLPS_TORCH_THREADS: ${RLPS_TORCH_THREADS:-1}
       RLPS_TOKEN: ${RLPS_TOKEN:-}

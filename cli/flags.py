@@ -399,6 +399,13 @@ def worker_training() -> Group:
         Flag("--obs-norm", "auto", "observation normalisation with statistics shared through the server: "
                                    "auto (on for MuJoCo envs), on, off. All workers of a run must agree",
              choices=["auto", "on", "off"]),
+        Flag("--algo", "ppo", "ppo: the paper's synchronous PPO (epochs of rounds per rollout); a3c: n-step "
+                              "advantage actor-critic; impala: V-trace actor-critic. a3c and impala push once per "
+                              "--n-steps segment and need a server in --mode async (rlps train sets it)",
+             choices=("ppo", "a3c", "impala")),
+        Flag("--n-steps", 20, "a3c / impala: env steps per segment (one push each)", type=positive_int),
+        Flag("--rho-bar", 1.0, "impala: V-trace truncation of the importance weight rho_t", type=positive_float),
+        Flag("--c-bar", 1.0, "impala: V-trace truncation of the trace coefficients c_i", type=positive_float),
         *ppo,
         Flag("--torch-threads", 1, "torch intra-op threads (1 is best when several workers share a machine)",
              type=positive_int),
@@ -433,11 +440,12 @@ TRAIN_DEFAULTS: dict[str, Any] = {
     "metrics_port": 0,
     "checkpoint_interval": 50,
     "tensorboard": TB_IN_RUN_DIR,
+    "mode": None,  # the algorithm's: sync for ppo, async for a3c and impala (train.resolve_mode)
 }
 
 #: The groups of `rlps train`, in help order; its server's host, TLS, token, checkpoint folder
 #: and round log are fixed by the run folder and loopback.
-TRAIN_SERVER = (SERVER_TRANSPORT.only("--port", "--metrics-port"), BARRIER,
+TRAIN_SERVER = (SERVER_TRANSPORT.only("--port", "--metrics-port"), BARRIER, ASYNC,
                 CHECKPOINTS.only("--checkpoint-interval", "--tensorboard"))
 
 STATUS = Group("status", (

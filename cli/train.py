@@ -15,7 +15,7 @@ are ordinary `rlps worker` processes, exactly as in a cluster. The run folder
     worker-<i>.log     each worker's output
 
 Stop rule: the mean of `reward_mean` over the last `--target-window` rollouts
-(rounds that carry new environment steps) reaches `--target-reward` (default: the environment's reward_threshold, 475
+(rounds that carry new environment steps; with a3c/impala, pushes that finished an episode) reaches `--target-reward` (default: the environment's reward_threshold, 475
 for CartPole-v1), or a budget (`--max-rounds`, `--max-env-steps`,
 `--max-seconds`) runs out.
 """
@@ -67,8 +67,22 @@ def prepare(p: argparse.ArgumentParser, argv: list[str]) -> None:
         p.set_defaults(**flags.config_defaults(pre.config, flags.by_dest(groups())))
 
 
+def resolve_mode(args: argparse.Namespace) -> None:
+    """The server's --mode follows the workers' --algo unless given: a3c and impala push once per
+    segment with no barrier, so they need async; ppo defaults to sync (async PPO works too)."""
+    from rlps.worker.worker import ASYNC_ALGOS
+
+    algo = getattr(args, "algo", "ppo")
+    if getattr(args, "mode", None) is None:
+        args.mode = "async" if algo in ASYNC_ALGOS else "sync"
+    elif args.mode == "sync" and algo in ASYNC_ALGOS:
+        raise flags.UsageError(f"--algo {algo} pushes once per segment with no barrier: it needs --mode async "
+                               "(the default for it), not --mode sync")
+
+
 def check(args: argparse.Namespace) -> None:
     """Everything that can be wrong with the flags, before the server or a worker starts."""
+    resolve_mode(args)
     settings_from(args)
     worker_cli = _worker_cli()
     worker_cli.ppo_config_from_args(args)
@@ -100,6 +114,7 @@ class Run:
     """One local training run: server thread, worker processes, stop rule, run folder."""
 
     def __init__(self, args: argparse.Namespace):
+        resolve_mode(args)
         self.args = args
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.name = args.name or f"{args.env}-{args.aggregator}-seed{args.seed}-{stamp}"
@@ -124,7 +139,10 @@ class Run:
     # ------------------------------------------------------------ round events
     def on_round(self, r: RoundRecord) -> None:
         self.last = r
-        if r.round_env_steps > 0 or not self.recent:  # one entry per rollout, not per epoch
+        # One entry per rollout, not per epoch; a3c/impala push per segment and say how many
+        # episodes ended in it ("episodes"): a push that finished none repeats the last reward.
+        fresh = r.metrics["episodes"] > 0 if "episodes" in r.metrics else r.round_env_steps > 0
+        if fresh or not self.recent:
             self.recent.append(r.reward_mean)
         running = sum(self.recent) / len(self.recent)
         a = self.args

@@ -429,6 +429,11 @@ def test_compose_file():
     assert int(over["worker"]["deploy"]["replicas"]) == 5
     assert compose_env(over["worker"])["RLPS_ENV"] == "LunarLander-v3"
     assert compose_env(over["parameter-server"])["RLPS_AGGREGATOR"] == "r-weighted"
+    assert senv["RLPS_MODE"] == "sync" and wenv["RLPS_ALGO"] == "ppo"  # the paper's synchronous PPO
+    over = compose_services({"RLPS_MODE": "async", "RLPS_ALGO": "impala", "RLPS_LR": "1e-3"})
+    assert compose_env(over["parameter-server"])["RLPS_MODE"] == "async"
+    assert compose_env(over["parameter-server"])["RLPS_LR"] == "1e-3"
+    assert compose_env(over["worker"])["RLPS_ALGO"] == "impala"
     # workers scale: no fixed name, no host ports, restarted by the engine
     assert "container_name" not in worker and "ports" not in worker
     assert worker["restart"] in ("unless-stopped", "on-failure", "always")
@@ -604,7 +609,8 @@ def wait_rounds(addr: str, cluster: Cluster, rounds: int, workers: int, timeout:
 
 
 def run_and_check(tmp_path: Path, server_cmd, server_env, worker_cmd, worker_envs, ckpt_dir: str):
-    """Starts the server and workers as given (only ports, hosts and the checkpoint path replaced).
+    """Starts the server and workers as given (only ports, hosts and the checkpoint path replaced);
+    returns the server's status after 2 rounds.
 
     Ports: the server's gRPC binds port 0 and each worker's /metrics any free port (-1); both
     print the port they got. The server's /metrics cannot be asked for any port (0 is "off"):
@@ -647,6 +653,7 @@ def run_and_check(tmp_path: Path, server_cmd, server_env, worker_cmd, worker_env
         for port in worker_metrics:  # every worker serves its own /metrics
             text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
             assert "rlps_worker_pushes_total" in text
+        return st
     finally:
         cluster.stop()
 
@@ -677,3 +684,18 @@ def test_compose_services_run_as_written(tmp_path):
     run_and_check(tmp_path, server["command"], compose_env(server), worker["command"],
                   # each container has its own hostname (RLPS_NAME={hostname})
                   [dict(compose_env(worker), HOSTNAME=f"c0ffee{i}") for i in range(n)], ckpt_dir=ckpt_dir)
+
+
+@pytest.mark.timeout(420)
+def test_compose_services_run_async_a3c_as_written(tmp_path):
+    """docker-compose.yml with RLPS_MODE=async RLPS_ALGO=a3c: the server applies every push at
+    once and the workers run A3C."""
+    services = compose_services({"RLPS_MODE": "async", "RLPS_ALGO": "a3c", "RLPS_LR": "1e-3"})
+    server, worker = services["parameter-server"], services["worker"]
+    vols = {v.split(":")[1]: v.split(":")[0] for v in server["volumes"]}
+    ckpt_dir = next(p for p in vols if p in server["command"])
+    n = int(worker["deploy"]["replicas"])
+    st = run_and_check(tmp_path, server["command"], compose_env(server), worker["command"],
+                       [dict(compose_env(worker), HOSTNAME=f"c0ffee{i}") for i in range(n)], ckpt_dir=ckpt_dir)
+    assert st.settings.mode == "async" and st.settings.learning_rate == pytest.approx(1e-3)
+    assert "algo a3c, update" in (tmp_path / "worker0.log").read_text()  # the worker's start line

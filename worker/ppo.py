@@ -114,6 +114,9 @@ class Rollout:
     returns: torch.Tensor      # [T] advantages + values (value targets)
     terminated: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [T] MDP ended after step t
     ends: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))        # [T] segment ended (term/trunc/cut)
+    rewards: np.ndarray = field(default_factory=lambda: np.zeros(0))           # [T] float64, times reward_scale
+    boot_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # steps whose next obs is ...
+    boot_obs: torch.Tensor | None = None       # ... [B, obs_dim] these (truncation, the cut), not obs[t + 1]
     episode_returns: list[float] = field(default_factory=list)
     episode_lengths: list[int] = field(default_factory=list)
     env_steps: int = 0
@@ -209,14 +212,12 @@ def collect_rollout(
         boot_obs[t - 1] = prep(state.obs)
 
     obs = torch.from_numpy(np.stack(obs_l))
+    steps = np.asarray(sorted(boot_obs), dtype=np.int64)
+    boot = torch.from_numpy(np.stack([boot_obs[s] for s in steps])) if boot_obs else None
     with torch.no_grad():
-        values = policy.value(obs).double().numpy()
-        next_values = np.zeros(t, dtype=np.float64)
-        next_values[:-1] = values[1:]
-        if boot_obs:
-            steps = sorted(boot_obs)
-            bv = policy.value(torch.from_numpy(np.stack([boot_obs[s] for s in steps]))).double().numpy()
-            next_values[steps] = bv
+        v = policy.value(obs)
+        values = v.double().numpy()
+        next_values = next_state_values(policy, v, steps, boot).double().numpy()
     terminated = np.asarray(term_l)
     ends = np.asarray(end_l)
     rewards = np.asarray(rew_l, dtype=np.float64) * cfg.reward_scale
@@ -231,11 +232,26 @@ def collect_rollout(
         returns=torch.from_numpy(ret).float(),
         terminated=terminated,
         ends=ends,
+        rewards=rewards,
+        boot_steps=steps,
+        boot_obs=boot,
         episode_returns=episodes,
         episode_lengths=lengths,
         env_steps=t,
         seconds=time.perf_counter() - t0,
     )
+
+
+def next_state_values(policy: ActorCritic, values: torch.Tensor, boot_steps: np.ndarray,
+                      boot_obs: torch.Tensor | None) -> torch.Tensor:
+    """V(s'_t) for every step t, given V(s_t) = ``values``: V(s_{t+1}) inside the rollout, V of the
+    final observation at a truncation or the cut. (At a termination the value is that of the
+    next episode's first state, which every return formula multiplies by 0.)"""
+    out = torch.zeros_like(values)
+    out[:-1] = values[1:]
+    if boot_obs is not None:
+        out[torch.from_numpy(boot_steps)] = policy.value(boot_obs).to(values.dtype)
+    return out
 
 
 # --------------------------------------------------------------------------- loss and gradient
@@ -291,12 +307,19 @@ def compute_gradients(
     """
     policy.zero_grad(set_to_none=True)
     loss, info = ppo_loss(policy, rollout, idx, cfg)
-    loss.backward()
-    info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm))
-    grads = {}
-    for name, p in policy.named_parameters():
-        grads[name] = p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p)
+    grads, info["grad_norm"] = gradients(policy, loss, cfg.max_grad_norm)
     return float(loss.detach()), grads, info
+
+
+def gradients(policy: ActorCritic, loss: torch.Tensor, max_grad_norm: float) -> tuple[dict[str, torch.Tensor], float]:
+    """Backpropagate ``loss`` (gradients zeroed before it was built), clip the global norm to
+    ``max_grad_norm`` and return (name -> gradient copy, norm before clipping). PPO, A3C and
+    IMPALA push what this returns."""
+    loss.backward()
+    norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), max_grad_norm))
+    grads = {name: p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p)
+             for name, p in policy.named_parameters()}
+    return grads, norm
 
 
 # --------------------------------------------------------------------------- the update

@@ -11,6 +11,10 @@
                    pull(min_version = version + 1)      # waits at the server's barrier
                    load the new weights
 
+A3C and IMPALA (``--algo a3c|impala``, a server in ``--mode async``): the same loop
+with a "rollout" of exactly ``--n-steps`` env steps and ONE push per segment, applied
+at once by the server (a3c.py and impala.py say what each computes).
+
 FedAvg (the server's ``update_kind`` is "parameters"): ``ppo_update`` with K x M
 local Adam steps (the worker's ``lr``) on the rollout starting from the pulled
 weights, then ONE push of the resulting parameters weighted by ``num_samples``,
@@ -46,6 +50,7 @@ seeded from ``numpy.random.SeedSequence([run_seed, worker_index])``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import signal
 import sys
@@ -70,6 +75,8 @@ from rlps.worker.ppo import (
     ppo_update,
 )
 
+#: Worker algorithms that push once per segment and need a server in async mode.
+ASYNC_ALGOS = ("a3c", "impala")
 RETURN_BUCKETS = (-1000, -300, -100, -30, 0, 30, 100, 200, 300, 500, 1000, 3000, 1e4, 3e4, 1e5, 3e5)
 SECONDS_BUCKETS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1, 3, 10, 30, 100, 300)
 PPO_HELP = {
@@ -93,6 +100,10 @@ class WorkerConfig:
     seed: int | None = None          # None: the server's run seed
     obs_norm: str = "auto"           # auto (on for MuJoCo) | on | off
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    algo: str = "ppo"                # ppo | a3c | impala (the last two need a server in async mode)
+    n_steps: int = 20                # a3c / impala: env steps per segment, one push each
+    rho_bar: float = 1.0             # impala: V-trace clip of rho_t
+    c_bar: float = 1.0               # impala: V-trace clip of c_i
     metrics_port: int = 0            # 0: no /metrics; -1: any free port (printed once bound)
     token: str | None = None
     tls_ca: str | None = None
@@ -207,6 +218,8 @@ class Worker:
     # ----------------------------------------------------------------- main loop
 
     def run(self) -> int:
+        import grpc
+
         from rlps import ParameterServerClient
         from rlps.client import RlpsClientError
 
@@ -254,7 +267,7 @@ class Worker:
             print(
                 f"rlps worker {cfg.name or info.worker_id} (index {info.worker_index}): {cfg.env_id}, "
                 f"net {cfg.net} with {parameter_count(policy)} parameters, run seed {run_seed}, "
-                f"update {info.settings.update_kind}, obs-norm {'on' if norm else 'off'}",
+                f"algo {cfg.algo}, update {info.settings.update_kind}, obs-norm {'on' if norm else 'off'}",
                 flush=True,
             )
             if info.needs_initial_weights:
@@ -268,7 +281,15 @@ class Worker:
             seed_env(env, env_seed)
             gen = np.random.default_rng(sample_seed)
             fedavg = str(info.settings.update_kind).lower().endswith("parameters")
-            self.loop(client, env, policy, norm, gen, fedavg)
+            if cfg.algo in ASYNC_ALGOS:
+                if info.settings.mode != "async":
+                    raise RlpsClientError(grpc.StatusCode.FAILED_PRECONDITION,
+                                          f"--algo {cfg.algo} needs a server in async mode (rlps server --mode "
+                                          f"async); this one runs {info.settings.mode!r}")
+                segments = dataclasses.replace(cfg.ppo, min_episodes=0, min_steps=cfg.n_steps)  # exactly n steps
+                self.loop(client, env, policy, norm, gen, segments, self.segment_round)
+            else:
+                self.loop(client, env, policy, norm, gen, cfg.ppo, self.fedavg_round if fedavg else self.gradient_rounds)
         except RlpsClientError as e:
             if not stop["flag"]:
                 print(f"rlps worker: {e}", file=sys.stderr, flush=True)
@@ -289,35 +310,60 @@ class Worker:
                 signal.signal(s, h)
         return 0
 
-    def loop(self, client: Any, env: Any, policy: ActorCritic, norm: ObsNorm | None, gen: np.random.Generator, fedavg: bool) -> None:
-        cfg, ppo, m = self.cfg, self.cfg.ppo, self.metrics
+    def loop(self, client: Any, env: Any, policy: ActorCritic, norm: ObsNorm | None, gen: np.random.Generator,
+             rule: PPOConfig, learn: Callable[..., Any]) -> None:
+        """Pull, then forever: collect a rollout by `rule`, and `learn` from it (one or more
+        pushes; it returns the weights to go on with, None to stop)."""
         w = self.pull(client, 0)
         self.load(policy, norm, w.tensors)
         state = EnvState.start(env)
         while True:
-            ro = collect_rollout(policy, state, ppo, gen, norm)
-            self.pending_steps += ro.env_steps
-            self.env_steps += ro.env_steps
-            self.returns.extend(ro.episode_returns)
-            m.env_steps.inc(ro.env_steps)
-            m.rollout_seconds.observe(ro.seconds)
-            m.steps_per_second.set(ro.env_steps / max(ro.seconds, 1e-9))
-            for r in ro.episode_returns:
-                m.episode_return.observe(r)
-            reward = ro.mean_return
-            if math.isnan(reward):
-                reward = self.last_reward
-            self.last_reward = reward
-            self.log(
-                f"version {w.version}: rollout {ro.env_steps} steps, {len(ro.episode_returns)} episodes, "
-                f"return {reward:.2f}, {ro.env_steps / max(ro.seconds, 1e-9):.0f} steps/s"
-            )
-            if fedavg:
-                w = self.fedavg_round(client, policy, norm, ro, gen, w, reward)
-            else:
-                w = self.gradient_rounds(client, policy, norm, ro, gen, w, reward)
+            ro = collect_rollout(policy, state, rule, gen, norm)
+            reward = self.collected(ro)
+            if ro.episode_returns:  # a short segment (a3c, impala) often finishes none
+                self.log(f"version {w.version}: rollout {ro.env_steps} steps, {len(ro.episode_returns)} episodes, "
+                         f"return {reward:.2f}, {ro.env_steps / max(ro.seconds, 1e-9):.0f} steps/s")
+            w = learn(client, policy, norm, ro, gen, w, reward)
             if w is None:
                 return
+
+    def collected(self, ro: Rollout) -> float:
+        """Count a rollout or segment (metrics, pending env steps); the reward its push carries:
+        the mean return of the episodes it finished, else the previous push's."""
+        m = self.metrics
+        self.pending_steps += ro.env_steps
+        self.env_steps += ro.env_steps
+        self.returns.extend(ro.episode_returns)
+        m.env_steps.inc(ro.env_steps)
+        m.rollout_seconds.observe(ro.seconds)
+        m.steps_per_second.set(ro.env_steps / max(ro.seconds, 1e-9))
+        for r in ro.episode_returns:
+            m.episode_return.observe(r)
+        reward = ro.mean_return
+        if math.isnan(reward):
+            reward = self.last_reward
+        self.last_reward = reward
+        return reward
+
+    def segment_round(self, client, policy, norm, seg: Rollout, gen, w, reward):
+        """A3C and IMPALA (a3c.py, impala.py): one push for a segment of --n-steps env steps,
+        applied at once by the async server. IMPALA pulls the latest weights between acting
+        and learning, so its gradient is taken at the current weights with V-trace
+        correcting for the behaviour policy's lag; A3C learns at the weights it acted with."""
+        from rlps.worker.a3c import a3c_update
+        from rlps.worker.impala import impala_update
+
+        cfg = self.cfg
+        if cfg.algo == "impala":
+            w = self.pull(client, 0)  # the learner's current weights
+            self.load(policy, norm, w.tensors)
+            mb = impala_update(policy, seg, cfg.ppo, rho_bar=cfg.rho_bar, c_bar=cfg.c_bar)
+        else:
+            mb = a3c_update(policy, seg, cfg.ppo)
+        # "episodes": how many episodes this push's reward is the mean of (0: it repeats the previous
+        # one), so that a stop rule or a report can count each finished episode once.
+        metrics = {**mb.diagnostics(), "episodes": float(len(seg.episode_returns))}
+        return self.exchange(client, policy, norm, w, mb.grads, reward, mb.loss, mb.samples, "gradient", metrics)
 
     def gradient_rounds(self, client, policy, norm, ro: Rollout, gen, w, reward):
         """``ppo_update`` whose step is a push-and-pull: one gradient push (one server

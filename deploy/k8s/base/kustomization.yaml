@@ -19,6 +19,9 @@ configMapGenerator:
       - RLPS_ENV=CartPole-v1
       - RLPS_NET=small
       - RLPS_AGGREGATOR=l-weighted
+      # sync + ppo: the paper's barrier; async + a3c or impala: every push applied at once
+      - RLPS_MODE=sync
+      - RLPS_ALGO=ppo
       - RLPS_WORKERS=3
       - RLPS_MIN_WORKERS=1
       - RLPS_BARRIER_TIMEOUT=30

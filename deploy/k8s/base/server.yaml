@@ -100,6 +100,8 @@ spec:
               valueFrom: {configMapKeyRef: {name: rlps-config, key: RLPS_BARRIER_TIMEOUT}}
             - name: RLPS_AGGREGATOR
               valueFrom: {configMapKeyRef: {name: rlps-config, key: RLPS_AGGREGATOR}}
+            - name: RLPS_MODE
+              valueFrom: {configMapKeyRef: {name: rlps-config, key: RLPS_MODE}}
             - name: RLPS_SEED
               valueFrom: {configMapKeyRef: {name: rlps-config, key: RLPS_SEED}}
             - name: RLPS_CHECKPOINT_INTERVAL

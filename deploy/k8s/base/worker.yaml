@@ -49,6 +49,8 @@ spec:
               valueFrom: {configMapKeyRef: {name: rlps-config, key: RLPS_ENV}}
             - name: RLPS_NET
               valueFrom: {configMapKeyRef: {name: rlps-config, key: RLPS_NET}}
+            - name: RLPS_ALGO
+              valueFrom: {configMapKeyRef: {name: rlps-config, key: RLPS_ALGO}}
             - name: OMP_NUM_THREADS
               value: "1"
           ports:
