@@ -3,6 +3,7 @@ each worker looping push(v, grad) -> pull(v + 1). py-spy attaches to the server
 or to worker 0 after a warm-up and is stopped (SIGINT) before the end.
 
     .venv/bin/python bench/prof_round.py --workers 8 --rounds 2000 --profile server --out prof/k8-server
+    .venv/bin/python bench/prof_round.py --workers 2 --params 748277 --exchange --rounds 600 --out prof/750k
 """
 
 from __future__ import annotations
@@ -26,16 +27,19 @@ from procstat import cpu_seconds, machine_busy  # noqa: E402
 from rlps import ParameterServerClient  # noqa: E402
 
 
-def worker(address, name, rounds, params, value, ready, progress, out):
+def worker(address, name, rounds, params, value, ready, progress, out, exchange=False):
     init = {"w": np.zeros(params, np.float32)}
     grad = {"w": np.full(params, value, np.float32)}
-    c = ParameterServerClient(address, name=name)
+    c = ParameterServerClient(address, name=name, recycle=exchange)
     c.join(init)
     ready.wait()
     c.pull(0)
     for v in range(rounds):
-        c.push(v, grad, reward=value, loss=value)
-        c.pull(v + 1)
+        if exchange:  # what rlps workers and bench_round do: one message each way on the session
+            c.exchange(v, grad, reward=value, loss=value)
+        else:
+            c.push(v, grad, reward=value, loss=value)
+            c.pull(v + 1)
         if name == "p0":
             progress.value = v + 1
     out.put(name)
@@ -53,6 +57,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=100, help="rounds before py-spy attaches")
     ap.add_argument("--tail", type=int, default=50, help="rounds left when py-spy stops")
     ap.add_argument("--out", default="prof/round")
+    ap.add_argument("--exchange", action="store_true",
+                    help="workers call exchange() (recycling pulled buffers) instead of push() then pull()")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     ctx = mp.get_context("spawn")
@@ -60,7 +66,7 @@ def main() -> None:
     try:
         ready, out, progress = ctx.Event(), ctx.Queue(), ctx.Value("i", 0)
         procs = [ctx.Process(target=worker, args=(server.address, f"p{i}", a.rounds, a.params, i + 1.0,
-                                                  ready, progress, out)) for i in range(a.workers)]
+                                                  ready, progress, out, a.exchange)) for i in range(a.workers)]
         for p in procs:
             p.start()
         init = {"w": np.zeros(a.params, np.float32)}

@@ -52,7 +52,9 @@ class Figures:
         self.written.append((name, caption))
         return name
 
-    def _curves(self, ax: Any, cell: Cell, rules: Sequence[str]) -> bool:
+    def _curves(self, ax: Any, cell: Cell, rules: Sequence[str], axis: str = "env_steps") -> bool:
+        """Mean curve and band of each rule against ``axis``: "env_steps", or "time" (seconds since
+        the server started: the paper normalised A3C and IMPALA by the time they ran)."""
         drawn = False
         colors = rule_colors()
         for r in rules:
@@ -60,7 +62,7 @@ class Figures:
             if s is None:
                 continue
             idx = [stats.rollout_rounds(run.env_steps) for run in s.runs]  # one point per rollout
-            xs = [run.env_steps[i] for run, i in zip(s.runs, idx)]
+            xs = [getattr(run, axis)[i] for run, i in zip(s.runs, idx)]
             ys = [run.reward[i] for run, i in zip(s.runs, idx)]
             grid, mean, lo, hi = stats.mean_curve_ci(xs, ys)
             c = colors.get(r)
@@ -71,7 +73,7 @@ class Figures:
         missing = [rule_label(r) for r in rules if r not in cell.rules]
         if cell.threshold is not None and drawn:
             ax.axhline(cell.threshold, color="0.5", ls=":", lw=1, label=f"threshold {cell.threshold:g}")
-        ax.set_xlabel("environment steps")
+        ax.set_xlabel("environment steps" if axis == "env_steps" else "wall time since the server started (s)")
         ax.set_ylabel("reward_mean")
         ax.grid(alpha=0.3)
         if drawn:
@@ -80,13 +82,14 @@ class Figures:
             ax.text(0.01, 0.01, "missing: " + ", ".join(missing), transform=ax.transAxes, fontsize=7, color="crimson", va="bottom")
         return drawn
 
-    def curves(self, cell: Cell, rules: Sequence[str], name: str) -> str | None:
+    def curves(self, cell: Cell, rules: Sequence[str], name: str, axis: str = "env_steps") -> str | None:
         if not self.enabled or not any(r in cell.rules for r in rules):
             return None
         fig, ax = _plt().subplots(figsize=(7, 4))
-        self._curves(ax, cell, rules)
-        ax.set_title(f"{cell.env} ({cell.net} network): mean reward, 95% CI of the mean", fontsize=10)
-        return self._save(fig, safe_name(name), f"{cell.env} {cell.net}")
+        self._curves(ax, cell, rules, axis)
+        per = "" if axis == "env_steps" else " against wall time"
+        ax.set_title(f"{cell.env} ({cell.net} network): mean reward{per}, 95% CI of the mean", fontsize=10)
+        return self._save(fig, safe_name(name), f"{cell.env} {cell.net}{per}")
 
     def netsize(self, env: str, cells: Sequence[Cell]) -> str | None:
         """One panel per network size of ``env``."""

@@ -29,7 +29,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from rlps.cli.flags import load_mapping
 
-from .paper import check_rule, default_threshold, rule_order
+from .paper import check_rule, default_threshold, rule_flags, rule_order
 
 #: `rlps train` stops early once the mean reward of its last rounds reaches the
 #: environment's reward_threshold. The tables need every run to use its whole
@@ -173,7 +173,7 @@ class RunSpec:
         argv = ["--no-progress", "--run-dir", str(self.run_dir(expdir)), "--env", self.env.id]
         if self.env.kwargs:
             argv += ["--env-kwargs", json.dumps(dict(self.env.kwargs), sort_keys=True)]
-        argv += ["--aggregator", self.rule, "--seed", str(self.seed), "--workers", str(self.workers), "--net", self.net]
+        argv += rule_flags(self.rule) + ["--seed", str(self.seed), "--workers", str(self.workers), "--net", self.net]
         argv += self.env.budget_args() + NO_TARGET
         argv += list(self.train_args) + list(self.env.train_args)
         return argv
@@ -486,8 +486,34 @@ def others_grid() -> Grid:
                 note=others_grid.__doc__ or "")
 
 
+#: The a3c-impala preset's budgets: the same env steps AND the same wall time for every run
+#: (the paper normalised A3C and IMPALA "by the amount of time it used to run"); a run stops at
+#: whichever comes first. Measured here (2 workers): sync PPO on CartPole uses 100k env steps
+#: in about 25-45 s; A3C and IMPALA take about 1,000 env steps per second, so 60 s is their
+#: binding budget there. HalfCheetah: 3 seeds, 300 s or 1M env steps.
+A3C_IMPALA_BUDGETS = {"CartPole-v1": (100_000, 60), "HalfCheetah-v5": (1_000_000, 300)}
+
+
+def a3c_impala_grid() -> Grid:
+    """The paper's Figure A3CIMPALA and its HalfCheetah remarks: synchronous PPO with
+    R-Weighted, L-Weighted and Baseline-sum against A3C and IMPALA (workers of the same
+    server in async mode, each push applied with weight 1), 2 workers each. CartPole-v1 with
+    10 seeds; HalfCheetah-v5 with Baseline-sum, A3C and IMPALA, 3 seeds. Every run of an
+    environment has the same env-step budget and the same wall-time budget
+    (``A3C_IMPALA_BUDGETS``), so the report's curves against env steps and against wall time
+    compare like with like. The wall-time budget makes the runs depend on the machine's
+    speed and load: run it on an idle machine."""
+    envs = [EnvSpec(id=e, max_env_steps=steps, train_args=("--max-seconds", str(secs)))
+            for e, (steps, secs) in A3C_IMPALA_BUDGETS.items()]
+    return Grid(name="a3c-impala", envs=envs, workers=2,
+                blocks=[Block(("CartPole-v1",), ("r-weighted", "l-weighted", "sum", "a3c", "impala"), ("small",),
+                              tuple(range(10))),
+                        Block(("HalfCheetah-v5",), ("sum", "a3c", "impala"), ("small",), tuple(range(3)))],
+                note=a3c_impala_grid.__doc__ or "")
+
+
 PRESETS = {"paper": paper_grid, "quick": quick_grid, "ll-claim": ll_claim_grid, "ll-nets": ll_nets_grid,
-           "others": others_grid}
+           "others": others_grid, "a3c-impala": a3c_impala_grid}
 
 
 def grid_from_args(

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .grid import EnvSpec
-from .paper import default_threshold
+from .paper import ASYNC_METHODS, aggregator_of, default_threshold
 from .store import done_state, read_round_text, round_log_path
 
 REQUIRED = ("round", "env_steps", "reward_mean")
@@ -137,8 +137,10 @@ def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int, name: str 
             settings = json.loads(sp.read_text())
         except json.JSONDecodeError:
             problems.append(f"{name}/settings.json: not JSON")
-    if settings.get("aggregator") not in (None, rule):
+    if settings.get("aggregator") not in (None, aggregator_of(rule)):
         problems.append(f"{name}: settings.json says aggregator {settings.get('aggregator')!r}, folder says {rule!r}")
+    if rule in ASYNC_METHODS and settings.get("algo") not in (None, rule):
+        problems.append(f"{name}: settings.json says algo {settings.get('algo')!r}, folder says {rule!r}")
     done, why = done_state(run_dir)
     return RunLog(
         env=env,

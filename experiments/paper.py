@@ -21,9 +21,22 @@ RULE_LABELS: dict[str, str] = {
     "fedavg": "FedAvg",
     "r-weighted-normalized": "R-Weighted (softmax)",
     "l-weighted-normalized": "L-Weighted (softmax)",
+    "a3c": "A3C",
+    "impala": "IMPALA",
 }
 
 BASELINE = "sum"
+
+#: The paper's asynchronous baselines (Figure A3CIMPALA): not aggregation rules but worker
+#: algorithms on a server in async mode, where each push is applied with weight 1 (the sum
+#: rule). A grid names them like rules; a run gets these `rlps train` flags. The learning
+#: rate is the one the CartPole learning tests use (tests/test_async_workers.py): with one
+#: optimizer step per 20-step segment, sync PPO's 5e-3 is too large. The entropy bonus
+#: beta = 0.01 is A3C's (Mnih et al. 2016) and IMPALA's order of magnitude.
+ASYNC_METHODS: dict[str, tuple[str, ...]] = {
+    "a3c": ("--aggregator", "sum", "--algo", "a3c", "--lr", "1e-3", "--n-steps", "20", "--ent-coef", "0.01"),
+    "impala": ("--aggregator", "sum", "--algo", "impala", "--lr", "1e-3", "--n-steps", "20", "--ent-coef", "0.01"),
+}
 
 #: The paper's reward thresholds of the steps-to-threshold table (Table
 #: "converge"), by environment family (the gymnasium id without its version),
@@ -51,9 +64,22 @@ def rule_order(rule: str) -> tuple[int, str]:
 
 
 def check_rule(rule: str) -> None:
-    """A grid may only name rules the server registers (`rlps train --aggregator` would refuse the rest)."""
-    if rule not in RULES:
-        raise ValueError(f"unknown aggregation rule {rule!r}; the server has {', '.join(sorted(RULES))}")
+    """A grid may only name rules the server registers (`rlps train --aggregator` would refuse the
+    rest) and the asynchronous methods."""
+    if rule not in RULES and rule not in ASYNC_METHODS:
+        raise ValueError(f"unknown aggregation rule {rule!r}; the server has {', '.join(sorted(RULES))} "
+                         f"(and the async methods {', '.join(ASYNC_METHODS)})")
+
+
+def rule_flags(rule: str) -> list[str]:
+    """The `rlps train` flags that select a grid's rule or async method."""
+    return list(ASYNC_METHODS.get(rule, ("--aggregator", rule)))
+
+
+def aggregator_of(rule: str) -> str:
+    """The server's --aggregator of a grid's rule (an async method runs with sum)."""
+    flags = rule_flags(rule)
+    return flags[flags.index("--aggregator") + 1]
 
 
 def env_family(env_id: str) -> str:
@@ -105,7 +131,7 @@ PAPER_STEPS_PERCENT: dict[str, dict[str, float]] = {
 
 #: Table variance (the paper's "variance"; on the scale of a standard deviation), by family and rule.
 PAPER_VARIANCE: dict[str, dict[str, float]] = {
-    "CartPole": {"r-weighted": 25.71, "l-weighted": 28.21, "sum": 28.60, "avg": 30.86},
+    "CartPole": {"r-weighted": 25.71, "l-weighted": 28.21, "sum": 28.60, "avg": 30.86, "impala": 13.25, "a3c": 118.81},
     "LunarLander": {"r-weighted": 33.37, "l-weighted": 57.37, "sum": 26.92, "avg": 50.87},
     "BipedalWalker": {"r-weighted": 33.57, "l-weighted": 40.26, "sum": 28.77, "avg": 40.66},
     "HalfCheetah": {"r-weighted": 256.32, "l-weighted": 515.75, "sum": 115.75, "avg": 229.85},

@@ -25,7 +25,7 @@ from .figures import Figures
 from .grid import net_order
 from .logs import Experiment, load_experiment
 from .markdown import definitions, folder_text
-from .paper import BASELINE, env_family, rule_label, rule_order
+from .paper import ASYNC_METHODS, BASELINE, env_family, rule_label, rule_order
 
 
 @dataclass
@@ -91,6 +91,9 @@ class Report:
                 continue
             self.w(*tables.paper_table(cell, rules, f"{cell.env} ({cell.net} network)"))
             self.figure(self.figures.curves(cell, rules, f"curves_{cell.env}_{cell.net}.png"), f"{cell.env} {cell.net}")
+            if any(r in ASYNC_METHODS for r in rules):  # async methods: also against the time they ran
+                self.figure(self.figures.curves(cell, rules, f"time_{cell.env}_{cell.net}.png", axis="time"),
+                            f"{cell.env} {cell.net} against wall time")
 
     def average_percent(self) -> None:
         cells = self.main_cells()

@@ -46,7 +46,7 @@ import os
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import AsyncIterator, Callable, Sequence
+from typing import Any, AsyncIterator, Awaitable, Callable, Sequence
 
 import numpy as np
 
@@ -380,9 +380,7 @@ class ParameterServerCore:
                 f"stale push: version {version} is closed, the open round is "
                 f"{self.model.version + (1 if self.round.closing else 0)}; pull the latest weights")
         segment = self._push_segment(member, header, specs) if header.HasField("shm") else None
-        update = Update(header.reward, header.loss, header.num_samples)
-        arrival = Arrival(member, update, self.rule.score(update), header.env_steps,
-                          asyncio.get_running_loop().create_future(), metrics=metrics)
+        arrival = self._arrival(member, header, metrics)
         self.round.arrivals[member.worker_id] = arrival
         member.active = True
         now = time.monotonic()
@@ -392,20 +390,7 @@ class ParameterServerCore:
                 self.settings.barrier_timeout, self._on_timeout, self.round)
         self._drop_stragglers_if_due()
         self._wake_turns()
-        buffer = None
-        try:
-            if segment is not None:
-                await self._expect_no_data(data)
-                await self._wait(arrival.turn)
-                work = (self._validate_and_fold, specs, segment, arrival)
-            else:
-                buffer = await self._stage(arrival)
-                payload = await self._receive(specs, data, header.total_bytes, buffer)
-                await self._wait(arrival.turn)
-                work = (self._fold, specs, payload, arrival)
-        except BaseException:
-            self._abandon(arrival, buffer)
-            raise
+        work, buffer = await self._receive_push(arrival, header, data, specs, segment)
         # From here the push is committed: a fold in a thread cannot be stopped, so the fold
         # and its bookkeeping run to the end even if this handler is cancelled (a retry then
         # finds the push in and is acknowledged as a duplicate, never folded twice).
@@ -445,30 +430,45 @@ class ParameterServerCore:
             return replace(member.last_ack, duplicate=True) if member.last_ack else self._ack(version, True)
         self._check_staleness(version, self.released)
         segment = self._push_segment(member, header, specs) if header.HasField("shm") else None
-        update = Update(header.reward, header.loss, header.num_samples)
-        arrival = Arrival(member, update, self.rule.score(update), header.env_steps,
-                          asyncio.get_running_loop().create_future(), metrics=metrics)
+        arrival = self._arrival(member, header, metrics)
         arrival.turn.set()  # no barrier order: the apply lock serialises
         self._pending[member.worker_id] = arrival
         member.active = True
-        buffer = None
-        try:
-            if segment is not None:
-                await self._expect_no_data(data)
-                work = (self._validate_and_fold, specs, segment, arrival)
-            else:
-                buffer = await self._stage(arrival)
-                payload = await self._receive(specs, data, header.total_bytes, buffer)
-                work = (self._fold, specs, payload, arrival)
-            await self._apply_lock.acquire()
-        except BaseException:
-            self._abandon(arrival, buffer)
-            raise
+        work, buffer = await self._receive_push(arrival, header, data, specs, segment, then=self._apply_lock.acquire)
         # Committed as in sync mode: the fold and the close run to the end even if this
         # handler is cancelled (a retry then gets the answer as a duplicate).
         commit = asyncio.ensure_future(self._commit_async(work, arrival, buffer, version))
         commit.add_done_callback(_retrieved)
         return await asyncio.shield(commit)
+
+    def _arrival(self, member: Member, header: pb.PushHeader, metrics: dict[str, float]) -> Arrival:
+        update = Update(header.reward, header.loss, header.num_samples)
+        return Arrival(member, update, self.rule.score(update), header.env_steps,
+                       asyncio.get_running_loop().create_future(), metrics=metrics)
+
+    async def _receive_push(self, arrival: Arrival, header: pb.PushHeader, data: AsyncIterator[bytes],
+                            specs: list[Spec], segment, then: Callable[[], Awaitable[Any]] | None = None,
+                            ) -> tuple[tuple, bytearray | None]:
+        """Take a push's bytes (read in place from its shared-memory segment, or streamed into
+        a staging buffer), wait for its turn, then `then` (async mode: the apply lock); returns
+        the fold to run and the buffer. Any failure or cancellation abandons the arrival."""
+        buffer = None
+        try:
+            if segment is not None:
+                await self._expect_no_data(data)
+                await self._wait(arrival.turn)
+                work = (self._validate_and_fold, specs, segment, arrival)
+            else:
+                buffer = await self._stage(arrival)
+                payload = await self._receive(specs, data, header.total_bytes, buffer)
+                await self._wait(arrival.turn)
+                work = (self._fold, specs, payload, arrival)
+            if then is not None:
+                await then()
+        except BaseException:
+            self._abandon(arrival, buffer)
+            raise
+        return work, buffer
 
     def _check_staleness(self, version: int, latest: int) -> None:
         if version > latest:

@@ -38,22 +38,29 @@ PPO_NAMES = frozenset({"approx_kl", "clipfrac", "entropy", "explained_variance",
 
 
 class TensorBoardLog:
-    """Round listener writing scalars with ``torch.utils.tensorboard.SummaryWriter``."""
+    """Round listener writing scalars with ``torch.utils.tensorboard``'s ``FileWriter``.
 
-    def __init__(self, folder: str | os.PathLike, flush_secs: float = 10.0) -> None:
+    One event per round holds all of its scalars (``SummaryWriter.add_scalar`` writes one event
+    per scalar: 14 per round, each CRC'd in pure Python by tensorboard's record writer on the
+    writer thread, which cost the server a quarter of its CPU in a `rlps train` profile). The
+    queue to the writer thread is long, so the event loop never waits for the disk."""
+
+    def __init__(self, folder: str | os.PathLike, flush_secs: float = 10.0, max_queue: int = 1000) -> None:
         # Imported here: loading torch.utils.tensorboard costs ~0.13 s on top of torch (measured on a
         # 2-core VM); a server without --tensorboard does not pay it.
-        from torch.utils.tensorboard import SummaryWriter
+        from tensorboard.compat.proto.summary_pb2 import Summary
+        from torch.utils.tensorboard.writer import FileWriter
 
         self.folder = str(folder)
-        self.writer = SummaryWriter(log_dir=self.folder, flush_secs=flush_secs)
+        self._summary = Summary
+        self.writer = FileWriter(self.folder, max_queue=max_queue, flush_secs=flush_secs)
 
     def __call__(self, record: Any) -> None:
         """Write one closed round (a ``RoundRecord``)."""
-        step, wall = int(record.env_steps), float(record.wall)
+        values = []
 
         def scalar(tag: str, value: float) -> None:
-            self.writer.add_scalar(tag, float(value), global_step=step, walltime=wall)
+            values.append(self._summary.Value(tag=tag, simple_value=float(value)))
 
         scalar("round/reward_mean", record.reward_mean)
         scalar("round/loss_mean", record.loss_mean)
@@ -67,6 +74,7 @@ class TensorBoardLog:
             scalar(f"weights/{w['index']}", w["weight"])
         for name, value in sorted(record.metrics.items()):
             scalar(("ppo/" if name in PPO_NAMES else "metrics/") + name, value)
+        self.writer.add_summary(self._summary(value=values), int(record.env_steps), float(record.wall))
 
     def flush(self) -> None:
         self.writer.flush()

@@ -227,10 +227,28 @@ def test_cli_overrides_of_a_preset():
 def test_rule_names_are_the_servers():
     from rlps.server.rules import RULES
 
-    assert set(paper.RULE_LABELS) <= set(RULES)
+    methods = set(RULES) | set(paper.ASYNC_METHODS)  # the async methods run with the server's sum
+    assert set(paper.RULE_LABELS) <= methods
     assert set(gridmod.PAPER_RULES) <= set(RULES)
     for preset in gridmod.PRESETS.values():
-        assert {r.rule for r in preset().runs()} <= set(RULES)
+        assert {r.rule for r in preset().runs()} <= methods
+    assert {paper.aggregator_of(m) for m in paper.ASYNC_METHODS} == {"sum"}
+
+
+def test_a3c_impala_preset_runs_async_methods_with_the_same_budgets():
+    grid = gridmod.PRESETS["a3c-impala"]()
+    runs = grid.runs()
+    assert len(runs) == 5 * 10 + 3 * 3
+    for r in runs:
+        argv = r.train_argv("EXP")
+        steps, secs = gridmod.A3C_IMPALA_BUDGETS[r.env.id]
+        assert argv[argv.index("--max-env-steps") + 1] == str(steps)
+        assert argv[argv.index("--max-seconds") + 1] == str(secs)
+        assert argv.count("--aggregator") == 1
+        if r.rule in ("a3c", "impala"):
+            assert argv[argv.index("--algo") + 1] == r.rule and argv[argv.index("--aggregator") + 1] == "sum"
+        else:
+            assert "--algo" not in argv and argv[argv.index("--aggregator") + 1] == r.rule
     with pytest.raises(ValueError, match="unknown aggregation rule 'l-weigthed'"):
         gridmod.grid_from_args(envs=["CartPole-v1"], rules="sum,l-weigthed", max_rounds=3)
 
