@@ -1130,7 +1130,7 @@ def main() -> None:
                               text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.TimeoutExpired):
         head = ""
-    print(f"# rlps from {src}" + (f" (git {head})" if head else ""))
+    print(f"# rlps from {os.path.relpath(src)}" + (f" (git {head})" if head else ""))  # no machine path
     print(f"# rlps client: exchange={'yes' if hasattr(ParameterServerClient, 'exchange') else 'no (push + pull)'}"
           f", variants {', '.join(f'{v} {kw}' for v, kw in variants) or '-'}")
     if float(loadavg().split()[0] if loadavg() != "?" else 0) > 0.5:

@@ -91,6 +91,8 @@ def decide(lo: float | None, hi: float | None, null: float, paper: float | None 
         return Verdict(UNDECIDED, f"direction confirmed, but the paper's figure is {side} our interval")
     if not has_paper:
         return Verdict(UNDECIDED, "paper's figure outside our interval, but no effect not excluded")
+    if paper is None:
+        return Verdict(UNDECIDED, "interval contains no effect")
     return Verdict(UNDECIDED, "interval contains both no effect and the paper's figure")
 
 
@@ -231,6 +233,24 @@ class Claims:
                         iv = _interval(smp[rule])
                     self._row(f"{c.env}: {rule_label(rule)} {name} % of Baseline-sum", paper, f"{paper:.2f} %",
                               point, iv, 100.0)
+                    self._difference_row(c, rule, score, name, paper)
+
+    def _difference_row(self, c: Cell, rule: str, score: str, name: str, paper: float) -> None:
+        """The same claim as a difference of means in reward units, rule minus Baseline-sum: always
+        defined (the paper's % is not when Baseline-sum is near or below the other rules' rewards),
+        so its half-width is the smallest difference these seeds could detect. Direction: the
+        paper's % against 100; a no-difference claim's margin is 2 % of |Baseline-sum's mean|."""
+        s, b = c.rules.get(rule), c.rules.get(BASELINE)
+        if s is None or b is None:
+            return
+        x, y = getattr(s, score), getattr(b, score)
+        iv = _interval(diff_samples(x, y, self.reps, self._seed())) if _enough(s, b) else (None, None)
+        d = 0 if abs(paper - 100.0) <= EQUIVALENCE_MARGIN else (1 if paper > 100.0 else -1)
+        margin = EQUIVALENCE_MARGIN / 100.0 * abs(float(y.mean()))
+        self._row(f"{c.env}: {rule_label(rule)} {name} - Baseline-sum {name}", None,
+                  f"{'higher' if d > 0 else 'lower' if d < 0 else 'equal'} ({paper:.2f} %)", float(x.mean() - y.mean()),
+                  iv, 0.0, d, unit="", note="reward units" + (f"; margin ±{margin:.2f}" if d == 0 else ""),
+                  margin=margin if d == 0 else None)
 
     def average_rows(self) -> None:
         """The averages over environments (paper: over its five) of R-/L-Weighted's percentages."""

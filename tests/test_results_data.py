@@ -268,6 +268,8 @@ def test_decide_known_answers():
     assert claims.decide(105.0, 112.0, 100.0, paper=99.92).label == claims.CONTRADICTED
     # a sentence without a figure (softmax "worse"): direction only; P(X > Y) against 0.5
     assert claims.decide(-30.0, -5.0, 0.0, direction=-1).label == claims.SUPPORTED
+    v = claims.decide(-30.0, 5.0, 0.0, direction=-1)  # no paper figure: only "no effect" can be in it
+    assert v.label == claims.UNDECIDED and v.why == "interval contains no effect"
     assert claims.decide(0.62, 0.9, 0.5, direction=1, margin=0.05).label == claims.SUPPORTED
     assert claims.decide(0.1, 0.5, 0.5, direction=1, margin=0.05).label == claims.CONTRADICTED
     # no interval: never decided
@@ -302,3 +304,8 @@ def test_claims_on_synthetic_runs_of_known_answers(tmp_path):
     assert "**supported**" in row or "**undecided at this power**" in row, row  # 99.67 %: a no-difference claim
     row = next(line for line in claims_part.splitlines() if "P(L-Weighted > Baseline-sum)" in line)
     assert "**supported**" in row, row
+    # the same claim in reward units: +100 with seed noise of 20, so an interval well above 0
+    row = next(line for line in claims_part.splitlines() if line.startswith("| HalfCheetah-v5: L-Weighted R̄ - Baseline-sum R̄ |"))
+    assert "**supported**" in row and "higher (109.84 %)" in row, row
+    point = float(row.split("|")[3].split("[")[0].replace(",", ""))
+    assert 60 < point < 140, row
