@@ -49,6 +49,8 @@ def encode(core) -> bytes:
         "settings": json.dumps(dataclasses.asdict(core.settings)),
         "rounds_completed": str(rounds),
         "env_steps": str(env_steps),
+        # async mode: the scores the score-weighted rules weigh the next push against
+        "async_window": json.dumps(list(core._window)),
     }
     return st_save(tensors, metadata=meta)
 
@@ -86,7 +88,7 @@ def latest(directory: str | os.PathLike) -> Path | None:
 
 
 def restore(core, path: str | os.PathLike) -> None:
-    """Load a checkpoint into a fresh core: weights, optimizer state, version."""
+    """Load a checkpoint into a fresh core: weights, optimizer state, version, the async score window."""
     blob = Path(path).read_bytes()
     from safetensors import safe_open  # metadata without a second parse of the tensors
 
@@ -114,6 +116,7 @@ def restore(core, path: str | os.PathLike) -> None:
         core.model.optimizer.load_state_dict({"state": state, "param_groups": groups})
     core.rounds_completed = int(meta.get("rounds_completed", 0))
     core.env_steps = int(meta.get("env_steps", 0))
+    core._window.extend(float(x) for x in json.loads(meta.get("async_window", "[]")))  # older checkpoints: none
     core.model.release()
 
 

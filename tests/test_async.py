@@ -232,3 +232,29 @@ def test_checkpoints_every_n_versions_and_resume(make_server, tmp_path):
     assert w.version == 4
     for k in init:
         np.testing.assert_array_equal(w.tensors[k], final[k])
+
+
+def test_resume_keeps_the_score_window(make_server, tmp_path):
+    """l-weighted in async mode weighs a push against the last --async-window scores; a resumed
+    server weighs its first push against the checkpoint's window, exactly as it would have."""
+    ck = tmp_path / "ckpt"
+    kw = dict(workers=3, aggregator="l-weighted", optimizer="sgd", lr=1.0, mode="async", checkpoint_dir=str(ck))
+    s = make_server(**kw, checkpoint_interval=3)
+    init = model()
+    (c0,) = clients(s, 1, init)
+    for v, loss in enumerate((1.0, 4.0, 9.0)):
+        c0.push(v, grads(init, 1.0), loss=loss)
+    window = s.call(lambda: list(s.core._window))
+    s.stop()
+    r = make_server(**kw, resume=True, round_log=str(tmp_path / "r.jsonl"))
+    assert r.call(lambda: list(r.core._window)) == window == [1.0, 4.0, 9.0]
+    (c,) = clients(r, 1, init)
+    c.push(3, grads(init, 1.0), loss=2.0)
+    (rec,) = lines(tmp_path / "r.jsonl")
+    # the weight of a loss of 2 against the window [4, 9, 2] (the oldest score left), not against [2] alone
+    fresh = make_server(**{**kw, "checkpoint_dir": None}, round_log=str(tmp_path / "f.jsonl"))
+    (f,) = clients(fresh, 1, init)
+    for v, loss in enumerate((4.0, 9.0, 2.0)):
+        f.push(v, grads(init, 1.0), loss=loss)
+    assert rec["workers"][0]["weight"] == lines(tmp_path / "f.jsonl")[-1]["workers"][0]["weight"]
+    assert rec["workers"][0]["weight"] != 1.0
