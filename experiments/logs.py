@@ -120,6 +120,16 @@ def read_round_log(path: Path, name: str | None = None) -> tuple[list[dict[str, 
     return recs, problems
 
 
+def episode_rounds(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """An asynchronous run's rounds (one per push, with a ``metrics.episodes`` count) reduced to the
+    pushes that ended an episode: a push that ended none repeats the previous reward (or 0 before the
+    first episode), so counting it would weight each episode by the pushes until the next one ended.
+    Synchronous runs (no ``episodes`` metric) are returned as they are."""
+    if not any("episodes" in (r.get("metrics") or {}) for r in recs):
+        return recs
+    return [r for r in recs if (r.get("metrics") or {}).get("episodes", 0) > 0]
+
+
 def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int, name: str | None = None) -> RunLog:
     """One run folder; ``name`` is how problems call it (the report gives paths relative to the experiment)."""
     problems: list[str] = []
@@ -141,6 +151,7 @@ def load_run(run_dir: Path, env: str, rule: str, net: str, seed: int, name: str 
         problems.append(f"{name}: settings.json says aggregator {settings.get('aggregator')!r}, folder says {rule!r}")
     if rule in ASYNC_METHODS and settings.get("algo") not in (None, rule):
         problems.append(f"{name}: settings.json says algo {settings.get('algo')!r}, folder says {rule!r}")
+    recs = episode_rounds(recs)
     done, why = done_state(run_dir)
     return RunLog(
         env=env,

@@ -75,7 +75,10 @@ def definitions(end_fraction: float, reps: int) -> list[str]:
         "## Definitions",
         "",
         "- **R̄** of a run: the mean over all its rounds of the round's `reward_mean` (the mean, over the workers, "
-        "of each worker's mean episodic return of its latest rollout). The R̄ of a rule is the mean over its runs (seeds).",
+        "of each worker's mean episodic return of its latest rollout). The R̄ of a rule is the mean over its runs (seeds). "
+        "Asynchronous runs (A3C, IMPALA: one round per push) count only the pushes that ended an episode (their "
+        "`metrics.episodes` > 0; the reward of such a push is the mean return of the episodes it ended); the others "
+        "repeat the previous reward and are left out of every statistic and curve.",
         f"- **R̄_end** of a run: the same mean over the last {f:.0%} of its rounds (ceil({f:g} n) rounds, at least one). "
         "The paper does not define the window of its \"average end reward\"; this is ours.",
         "- **% of Baseline-sum**, the paper's rule: \"when most algorithms have a negative reward, we shift all "

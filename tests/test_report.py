@@ -454,3 +454,18 @@ def test_threshold_prose_reads_the_papers_thresholds(monkeypatch):
     monkeypatch.setitem(paper.PAPER_THRESHOLDS, "CartPole", 450.0)
     assert "CartPole 450," in " ".join(markdown.definitions(0.1, 100))
     assert gridmod.EnvSpec(id="CartPole-v1", max_rounds=1).threshold == 450.0  # the grid reads the same table
+
+
+def test_async_runs_count_only_pushes_that_ended_an_episode():
+    from rlps.experiments.logs import episode_rounds
+
+    sync = [{"round": i, "env_steps": 100 * i, "reward_mean": float(i), "metrics": {"approx_kl": 0.1}} for i in range(3)]
+    assert episode_rounds(sync) == sync
+    pushes = [{"round": 0, "env_steps": 20, "reward_mean": 0.0, "metrics": {"episodes": 0.0}},
+              {"round": 1, "env_steps": 40, "reward_mean": 30.0, "metrics": {"episodes": 1.0}},
+              {"round": 2, "env_steps": 60, "reward_mean": 30.0, "metrics": {"episodes": 0.0}},
+              {"round": 3, "env_steps": 80, "reward_mean": 50.0, "metrics": {"episodes": 2.0}}]
+    kept = episode_rounds(pushes)
+    assert [r["round"] for r in kept] == [1, 3]
+    # R̄ is then the mean over the episode-ending pushes (40), not over all pushes (27.5)
+    assert stats.r_bar([r["reward_mean"] for r in kept]) == 40.0
