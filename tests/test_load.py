@@ -1,14 +1,17 @@
 """A short load run of one `rlps server` (bench/load.py; docs/load.md has the long runs).
 
 64 grpc.aio workers in 2 processes against a real server process, a 1M-parameter float32
-model (4 MB), sum rule, sgd: a 15 s soak in which every round must have all 64 pushes, then
-10 s of churn (about 10 % of the workers leave and join again per round) in which rounds
+model (4 MB), sum rule, sgd: a 30 s soak in which every round must have all 64 pushes, then
+20 s of churn (about 10 % of the workers leave and join again per round) in which rounds
 must keep closing with no worker counted twice. In both, the server's open descriptors
 must come back to their count before the workers connected, and its RSS must not climb:
 the Theil-Sen slope (robust to one spike) over the second half of the run stays below
 SLOPE_LIMIT MiB/min.
-That bound is generous because a 10 s window is noisy; it still catches a model-sized
-(4 MB) leak per round, which at about one round per second is ~240 MiB/min.
+That bound is generous because a short window is noisy; it still catches a model-sized
+(4 MB) leak per round, which at about one round per second is ~240 MiB/min. The runs are 30 and
+20 s because the server's RSS climbs about 150 MB while its buffers and the 64 connections warm
+up (measured: 315 -> 460 MB, flat from about 8 s on); over the 7 s second half of a 15 s soak the
+slope of a leak-free server measured -73 to +184 MiB/min (the last on a loaded CI machine).
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ def _common(s: dict) -> None:
 
 
 def test_soak_every_round_has_every_push():
-    s = load.run(workers=WORKERS, seconds=15, procs=2, sample_every=0.5, settle=10.0)
+    s = load.run(workers=WORKERS, seconds=30, procs=2, sample_every=0.5, settle=10.0)
     _common(s)
     log = s["round_log"]
     assert log["rounds_short_of_all"] == 0 and log["pushes_per_round_min"] == WORKERS, log
@@ -50,7 +53,7 @@ def test_soak_every_round_has_every_push():
 
 
 def test_churn_rounds_keep_closing():
-    s = load.run(workers=WORKERS, seconds=10, procs=2, churn=True, churn_rate=0.1, sample_every=0.5,
+    s = load.run(workers=WORKERS, seconds=20, procs=2, churn=True, churn_rate=0.1, sample_every=0.5,
                  settle=10.0, barrier_timeout=10.0)
     _common(s)
     assert s["churn"]["leaves_and_rejoins"] > 0, s["churn"]
