@@ -176,14 +176,15 @@ class Shadow:
     """The weights the server must hold, computed from the accepted pushes.
 
     Parameters are kept in float32 and every round is computed in the server's float
-    order: the float64 sum of the pushes in worker-index order, times the rule's weights,
-    cast once to float32 (the merge buffer), then SGD's p + (-lr) * u in float32. -lr is a
-    power of two, so that product is exact and whether torch fuses the multiply-add does
-    not matter. A round whose update is not finite in its dtype releases the weights
-    unchanged (the server's "step_failed" path). Statistics are float64 sums, exact.
+    order: the sum of the pushes in worker-index order (float32 for `sum`, which the
+    server's default --sum-dtype auto adds in float32; float64 for the scored rules), times
+    the rule's weights, cast once to float32 (the merge buffer), then SGD's p + (-lr) * u in
+    float32. -lr is a power of two, so that product is exact and whether torch fuses the
+    multiply-add does not matter. A round whose update is not finite in its dtype releases
+    the weights unchanged (the server's "step_failed" path). Statistics are float64 sums, exact.
 
-    For the `sum` rule (weight 1, nothing else computed in float64) this is bit-for-bit
-    the server's arithmetic, so `bound` stays 0 and weights are compared exactly. For
+    For the `sum` rule (weight 1, float32 additions in order) this is bit-for-bit the
+    server's arithmetic, so `bound` stays 0 and weights are compared exactly. For
     `l-weighted` the server folds S1 = sum (a_i - a_1) g_i and merges alpha*S1 + c0*S0
     instead of sum w_i g_i: the float64 results differ by ~1e-16 relative, which can flip
     the float32 rounding of u by one unit in the last place (ulp) and hence the rounding of
@@ -216,10 +217,12 @@ class Shadow:
         new, bounds, finite = {}, {}, True
         with np.errstate(over="ignore", invalid="ignore"):
             for name, (shape, dtype) in LAYOUT.items():
-                s = np.zeros(shape, np.float64)
-                for p, wi in zip(pushes, w):
-                    g = p.tensors[name].astype(np.float64)
-                    s = s + (g if name in STATS else wi * g)
+                narrow = self.rule == "sum" and name not in STATS  # --sum-dtype auto: float32 sums
+                s = np.zeros(shape, np.float32 if narrow else np.float64)
+                for i, (p, wi) in enumerate(zip(pushes, w)):
+                    g = p.tensors[name].astype(s.dtype)
+                    term = g if name in STATS or narrow else wi * g
+                    s = term.copy() if i == 0 else s + term
                 if name in STATS:
                     finite &= bool(np.isfinite(s).all())
                     new[name] = self.values[name] + s

@@ -315,6 +315,9 @@ BARRIER = Group("barrier and aggregation", (
     Flag("--max-buffer-bytes", 1 << 30, "memory the robust rules (median, trimmed-mean, krum) may use to hold a "
                                         "round's updates, k x model; e.g. 1GiB, 512MiB. A run that needs more is "
                                         "refused when its model's layout is set", type=byte_size, metavar="BYTES"),
+    Flag("--sum-dtype", "auto", "auto: sum and avg add float32 parameters in float32, as an all-reduce does "
+                                "(about 3x faster folds for large models); float64: every round sum in float64. "
+                                "The score-weighted rules always sum in float64", choices=("auto", "float64")),
 ))
 
 ASYNC = Group("asynchronous mode", (

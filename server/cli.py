@@ -26,7 +26,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
                     aggregator=args.aggregator, h=args.h, optimizer=args.optimizer, lr=args.lr, seed=args.seed,
                     header_timeout=args.header_timeout, shm=args.shm, staging_bytes=int(args.staging_mb * 2**20),
                     clip_norm=args.clip_norm, trim_fraction=args.trim_fraction, krum_f=args.krum_f,
-                    krum_m=args.krum_m, max_buffer_bytes=args.max_buffer_bytes,
+                    krum_m=args.krum_m, max_buffer_bytes=args.max_buffer_bytes, sum_dtype=args.sum_dtype,
                     mode=getattr(args, "mode", None) or "sync", max_staleness=getattr(args, "max_staleness", None),
                     async_window=getattr(args, "async_window", None))
 

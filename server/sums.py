@@ -7,8 +7,12 @@ w_i = alpha * a_i + beta gives
 
 a_ref is the first score of the round: subtracting it keeps S1 small when the
 scores are large and close together (HumanoidStandup returns ~1e5), which would
-otherwise cancel catastrophically in alpha * S1 - alpha * r_min * S0. Sums are
-float64 whatever the tensors' dtype.
+otherwise cancel catastrophically in alpha * S1 - alpha * r_min * S0. The scored
+rules sum in float64 whatever the tensors' dtype. The unscored ones (sum, avg: every
+weight is the same) add float32 parameters in float32 (`exact=False`, the server's
+`--sum-dtype auto`), as an all-reduce does: a fold then moves 12 bytes per element
+instead of 20, about 3x faster at 10M parameters, and the sum is still bit-for-bit
+the same for the same pushes in the same order. `--sum-dtype float64` keeps float64.
 
 STATISTIC tensors are summed without weights: their increments add up.
 
@@ -185,21 +189,42 @@ def plan(specs: Sequence[Spec], offsets: Mapping[str, int] | None = None) -> lis
 
 
 class RoundSums:
-    def __init__(self, specs: Sequence[Spec], weighted: bool):
+    def __init__(self, specs: Sequence[Spec], weighted: bool, exact: bool = True):
+        """`weighted`: the rule's weights depend on the scores (S1 is kept). `exact`: every
+        sum in float64; otherwise (unweighted rules only) float32, float16 and bfloat16
+        PARAMETER tensors are summed in float32 (statistics and float64 tensors stay float64)."""
         self.specs = list(specs)
         self.weighted = weighted
-        self.offsets: dict[str, int] = {}
-        total = 0
+        narrow = not (exact or weighted)
+        self.offsets: dict[str, int] = {}  # in the layout's element order (runs are contiguous here)
+        # Each tensor's sums live in one of two lanes, float64 (0) or float32 (1), at its own
+        # offset there; a run (one dtype and role) never crosses lanes.
+        self._local: dict[tuple[int, int], int] = {}
+        sizes, total = [0, 0], 0
         for sp in self.specs:
+            lane = int(narrow and sp.role == pb.PARAMETER and sp.dtype != pb.FLOAT64)
             self.offsets[sp.name] = total
+            self._local[(total, lane)] = sizes[lane]
+            sizes[lane] += sp.numel
             total += sp.numel
         # Filled now, not np.zeros: zeros are mapped lazily and the first fold would pay a
         # page fault per 4 KiB (0.1-0.3 s for a 40 MB model, measured) inside a round.
-        self.s0 = np.full(total, 0.0)
-        # S1 over the whole layout (its STATISTIC part stays unused): one flat array like S0.
+        self.s0 = np.full(sizes[0], 0.0)
+        self.s0_narrow = np.full(sizes[1], 0.0, np.float32)
+        # S1 over the whole layout (its STATISTIC part stays unused): one flat array like S0
+        # (weighted rules are exact: everything is in lane 0).
         self.s1 = np.full(total, 0.0) if weighted else None
         self.a_ref: float | None = None
         self.count = 0
+
+    def _lane(self, parameter: bool, dtype: int) -> int:
+        return int(self.s0_narrow.size > 0 and parameter and dtype != pb.FLOAT64)
+
+    def _s0(self, off: int, n: int, parameter: bool, dtype: int) -> np.ndarray:
+        """The S0 elements of the n layout elements from `off` (one run or tensor)."""
+        lane = self._lane(parameter, dtype)
+        lo = self._local[(off, lane)]
+        return (self.s0_narrow if lane else self.s0)[lo:lo + n]
 
     def reset(self) -> None:
         self.a_ref = None
@@ -215,23 +240,24 @@ class RoundSums:
         its PARAMETER values, measured while folding (None with measure=False). With `scale`
         (clipping: the caller has measured the norm already) the PARAMETER values are
         multiplied by it, and nothing is measured."""
-        return self._fold([(r.values(payload), r.elem_offset, r.parameter) for r in runs], score, scale, measure)
+        return self._fold([(r.values(payload), r.elem_offset, r.parameter, r.dtype) for r in runs], score, scale,
+                          measure)
 
     def fold(self, values: Mapping[str, np.ndarray], score: float, scale: float | None = None,
              measure: bool = True) -> float | None:
         """Add one validated update given tensor by tensor (float arrays; bfloat16 as float32)."""
-        return self._fold([(np.asarray(values[sp.name]).reshape(-1), self.offsets[sp.name], sp.role == pb.PARAMETER)
-                           for sp in self.specs], score, scale, measure)
+        return self._fold([(np.asarray(values[sp.name]).reshape(-1), self.offsets[sp.name], sp.role == pb.PARAMETER,
+                            sp.dtype) for sp in self.specs], score, scale, measure)
 
-    def _fold(self, parts: Sequence[tuple[np.ndarray, int, bool]], score: float, scale: float | None,
+    def _fold(self, parts: Sequence[tuple[np.ndarray, int, bool, int]], score: float, scale: float | None,
               measure_norm: bool = True) -> float | None:
         first = self.count == 0
         if first:
             self.a_ref = score
         delta = score - self.a_ref
         squares: list[float] = []
-        for v, off, parameter in parts:
-            s0 = self.s0[off:off + v.size]
+        for v, off, parameter, dtype in parts:
+            s0 = self._s0(off, v.size, parameter, dtype)
             s1 = self.s1[off:off + v.size] if self.s1 is not None and parameter else None
             measure = parameter and scale is None and measure_norm
             scaled = parameter and scale is not None
@@ -269,7 +295,7 @@ class RoundSums:
         self.count += 1
         if scale is not None or not measure_norm:
             return None
-        return _norm_of(squares, [v for v, _, parameter in parts if parameter])
+        return _norm_of(squares, [v for v, _, parameter, _ in parts if parameter])
 
     def merged_into(self, alpha: float, beta: float, out: Mapping[str, np.ndarray]) -> None:
         """Write sum_i w_i g_i of every PARAMETER tensor into `out` (in out's dtype)."""
@@ -278,7 +304,7 @@ class RoundSums:
             if s.role != pb.PARAMETER:
                 continue
             off = self.offsets[s.name]
-            s0, dst = self.s0[off:off + s.numel], out[s.name].reshape(-1)
+            s0, dst = self._s0(off, s.numel, True, s.dtype), out[s.name].reshape(-1)
             s1 = self.s1[off:off + s.numel] if self.s1 is not None and alpha != 0.0 else None
 
             @np.errstate(over="ignore")  # overflow to inf in a narrow dtype: Model.step refuses it
@@ -304,7 +330,7 @@ class RoundSums:
         return out
 
     def statistics(self) -> dict[str, np.ndarray]:
-        return {s.name: self.s0[self.offsets[s.name]:self.offsets[s.name] + s.numel].reshape(s.shape)
+        return {s.name: self._s0(self.offsets[s.name], s.numel, False, s.dtype).reshape(s.shape)
                 for s in self.specs if s.role == pb.STATISTIC}
 
 

@@ -210,3 +210,38 @@ def test_fold_measures_the_push_norm_and_clips_bit_identically(weighted, n):
         loose.fold_payload(payload, runs, 1.0 + i, clip_scale(push_norm(payload, runs), 1e40))
     assert loose.s0.tobytes() == plain.s0.tobytes()
     assert not weighted or loose.s1.tobytes() == plain.s1.tobytes()
+
+
+@pytest.mark.parametrize("n", [9, 2 * 65536 + 5])
+def test_unweighted_sums_add_float32_parameters_in_float32(n):
+    """exact=False (--sum-dtype auto, unscored rules): float32 and float16 PARAMETER tensors are
+    summed in float32 in fold order, bit for bit what a plain float32 loop gives; float64
+    parameters and the statistics stay float64; payload runs and tensors give the same bytes."""
+    from rlps.wire import payload_views
+
+    layout = [Spec("a", pb.FLOAT32, (n,)), Spec("d", pb.FLOAT64, (4,)), Spec("h", pb.FLOAT16, (6,)),
+              Spec("n", pb.FLOAT64, (3,), pb.STATISTIC), Spec("e", pb.FLOAT32, (0,))]
+    rng = np.random.default_rng(n)
+    pushes = [{s.name: (rng.standard_normal(s.shape) * 3).astype(s.numpy_dtype) for s in layout} for _ in range(5)]
+    narrow, exact, by_run = (RoundSums(layout, weighted=False, exact=False), RoundSums(layout, weighted=False),
+                             RoundSums(layout, weighted=False, exact=False))
+    assert narrow.s0_narrow.dtype == np.float32 and narrow.s0_narrow.size == n + 6 and narrow.s0.size == 7
+    runs = by_run.plan(layout)
+    for p in pushes:
+        narrow.fold(p, 0.0)
+        exact.fold(p, 0.0)
+        by_run.fold_payload(b"".join(bytes(v) for v in payload_views(layout, p)), runs, 0.0)
+    got, want64 = narrow.merged(0.0, 0.5), exact.merged(0.0, 0.5)
+    for k in ("a", "h"):
+        acc = pushes[0][k].astype(np.float32)
+        for p in pushes[1:]:
+            acc = acc + p[k].astype(np.float32)  # float32 additions, in order
+        assert got[k].tobytes() == (acc.astype(np.float64) * 0.5).tobytes()
+        np.testing.assert_allclose(got[k], want64[k], rtol=1e-5, atol=1e-5)
+    for k in ("d",):
+        assert got[k].tobytes() == want64[k].tobytes()
+    assert narrow.statistics()["n"].tobytes() == exact.statistics()["n"].tobytes()
+    assert by_run.s0_narrow.tobytes() == narrow.s0_narrow.tobytes() and by_run.s0.tobytes() == narrow.s0.tobytes()
+    # weighted rules ignore exact=False: S0 and S1 stay float64
+    w = RoundSums(layout, weighted=True, exact=False)
+    assert w.s0_narrow.size == 0 and w.s0.dtype == np.float64 and w.s0.size == n + 13

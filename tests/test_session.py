@@ -285,6 +285,51 @@ def test_a_reader_notices_a_slot_overwritten_while_it_read(make_server):
     assert c.pull(0).version == 2
 
 
+@pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+def test_zero_copy_weights_are_views_of_the_slot_until_it_is_reused(make_server):
+    """zero_copy: pulled weights are read-only views of the server's slot (no copy); a synchronous
+    worker finds them intact until its next-but-one exchange; then intact() says so, and the
+    worker's load() pulls and loads the latest weights instead of torn ones."""
+    import torch
+
+    from rlps.worker.worker import Worker, WorkerConfig
+
+    s = make_server(workers=1, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model()
+    (c,) = clients(s, 1, init, zero_copy=True)
+    assert c.info.shm
+    g = {k: np.ones_like(v) for k, v in init.items()}
+    after = [init["t0"]]  # SGD with lr 1 steps by -1, in float32
+    for _ in range(3):
+        after.append(after[-1] - np.float32(1.0))
+    w1 = c.exchange(0, g, loss=1.0)
+    assert w1.version == 1 and w1.intact() and not w1.tensors["t0"].flags.writeable
+    np.testing.assert_array_equal(w1.tensors["t0"], after[1])
+    w2 = c.exchange(1, g, loss=1.0)  # version 2: the other slot
+    assert w1.intact() and w2.intact()
+    np.testing.assert_array_equal(w1.tensors["t0"], after[1])
+    w3 = c.exchange(2, g, loss=1.0)  # version 3 reuses version 1's slot
+    assert not w1.intact() and w2.intact() and w3.intact()
+    np.testing.assert_array_equal(w1.tensors["t0"], after[3])  # the view shows the slot's new bytes
+    plain = ParameterServerClient(s.address, name="plain", shm=False, timeout=10)
+    plain.join(init)
+    assert plain.pull(3).tensors["t0"].tobytes() == w3.tensors["t0"].tobytes()
+
+    class Policy(torch.nn.Module):  # the layout of model(): t0 (3, 4), t1 (4,)
+        def __init__(self):
+            super().__init__()
+            self.t0, self.t1 = torch.nn.Parameter(torch.zeros(3, 4)), torch.nn.Parameter(torch.zeros(4))
+
+    worker, policy = Worker(WorkerConfig()), Policy()
+    got = worker.load(policy, None, w1, c)  # torn: the latest (3) is pulled and loaded
+    assert got.version == 3 and got.intact()
+    np.testing.assert_array_equal(policy.t0.detach().numpy(), after[3])
+    assert worker.load(policy, None, w2, c) is w2  # intact: loaded as it is
+    np.testing.assert_array_equal(policy.t0.detach().numpy(), after[2])
+    plain.close()
+    c.close()
+
+
 def test_many_concurrent_pushes_share_a_few_staging_buffers(make_server):
     """12 pushes stream at once through 2 staging buffers, in any arrival order; the sums are
     folded in worker-index order all the same."""

@@ -203,12 +203,19 @@ class Worker:
             tensors.update(norm.zeros())
         return tensors
 
-    def load(self, policy: ActorCritic, norm: ObsNorm | None, tensors: dict[str, np.ndarray]) -> None:
-        with torch.no_grad():
-            for n, p in policy.named_parameters():
-                p.copy_(torch.from_numpy(np.asarray(tensors[n])).reshape(p.shape))
-        if norm is not None:
-            norm.load(tensors)
+    def load(self, policy: ActorCritic, norm: ObsNorm | None, w, client=None):
+        """Copy weights `w` into the policy (and the observation statistics) and return them.
+        Zero-copy weights are views of the server's slot: should the server have reused the
+        slot while we copied (async mode, or we were dropped as a straggler), the latest
+        weights are pulled and loaded instead."""
+        while True:
+            for n, p in policy.named_parameters():  # CPU parameters: .numpy() shares their memory
+                np.copyto(p.detach().numpy(), np.asarray(w.tensors[n]).reshape(p.shape))
+            if norm is not None:
+                norm.load(w.tensors)
+            if client is None or w.intact():
+                return w
+            w = self.pull(client, 0)
 
     def with_statistics(self, update: dict[str, Any], norm: ObsNorm | None) -> dict[str, Any]:
         if norm is not None:
@@ -253,6 +260,7 @@ class Worker:
             push_timeout=cfg.push_timeout,
             pull_timeout=cfg.pull_timeout,
             recycle=True,  # pulled weights are copied into the policy at once
+            zero_copy=True,  # on one host: straight from the server's slot into the policy (load())
         )
         old = {}
         if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
@@ -314,8 +322,7 @@ class Worker:
              rule: PPOConfig, learn: Callable[..., Any]) -> None:
         """Pull, then forever: collect a rollout by `rule`, and `learn` from it (one or more
         pushes; it returns the weights to go on with, None to stop)."""
-        w = self.pull(client, 0)
-        self.load(policy, norm, w.tensors)
+        w = self.load(policy, norm, self.pull(client, 0), client)
         state = EnvState.start(env)
         while True:
             ro = collect_rollout(policy, state, rule, gen, norm)
@@ -355,8 +362,7 @@ class Worker:
 
         cfg = self.cfg
         if cfg.algo == "impala":
-            w = self.pull(client, 0)  # the learner's current weights
-            self.load(policy, norm, w.tensors)
+            w = self.load(policy, norm, self.pull(client, 0), client)  # the learner's current weights
             mb = impala_update(policy, seg, cfg.ppo, rho_bar=cfg.rho_bar, c_bar=cfg.c_bar)
         else:
             mb = a3c_update(policy, seg, cfg.ppo)
@@ -426,13 +432,11 @@ class Worker:
             # stale: the round moved on without us; from the future or no weights: the server
             # restarted from an older checkpoint (or none). Either way go on from the latest.
             w = e.weights if e.weights is not None else self.pull(client, 0)
-            self.load(policy, norm, w.tensors)
-            return w
+            return self.load(policy, norm, w, client)
         finally:
             self.metrics.exchange_seconds.observe(time.perf_counter() - t0)
         self.accepted(norm, new.pushed)
-        self.load(policy, norm, new.tensors)
-        return new
+        return self.load(policy, norm, new, client)
 
     # ----------------------------------------------------------------- calls
 

@@ -91,6 +91,14 @@ class Weights:
     tensors: dict[str, np.ndarray]
     #: For exchange(): how the server acknowledged the push.
     pushed: "PushResult | None" = None
+    #: zero_copy: whether the server's slot still holds this version (the seqlock).
+    _intact: "Callable[[], bool] | None" = None
+
+    def intact(self) -> bool:
+        """Whether `tensors` still hold this version. Always True for copied weights; for
+        zero-copy views, False once the server has reused their shared-memory slot: load
+        (copy) the views, then check this, and pull again if it is False."""
+        return self._intact is None or self._intact()
 
 
 @dataclass(frozen=True)
@@ -119,14 +127,22 @@ class ParameterServerClient:
     recycle: pulled arrays live in two buffers that the pulls take in turn, so a
         pull allocates nothing; a Weights' arrays are then overwritten by the
         next-but-one pull (copy them, or load them into a model, before that).
+    zero_copy: weights that come through shared memory are read-only views of the
+        server's slot, not copies (the pull copies nothing; loading them into a model is
+        then the only copy). The server reuses a slot two releases later: a synchronous
+        worker that pushes every round always finds its views intact until its
+        next-but-one exchange; anyone else (async mode, a dropped straggler, a reader
+        that only pulls) loads them and then checks `Weights.intact()`, pulling again
+        when it is False. Weights that stream are copies as usual.
     """
 
     def __init__(self, target: str, *, name: str = "", token: str | None = None,
                  root_certificates: bytes | None = None, private_key: bytes | None = None,
                  certificate_chain: bytes | None = None, timeout: float = 30.0, push_timeout: float = 600.0,
                  pull_timeout: float = 600.0, retries: int = 8, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 session: bool = True, shm: bool = True, recycle: bool = False):
+                 session: bool = True, shm: bool = True, recycle: bool = False, zero_copy: bool = False):
         self.target = target
+        self.zero_copy = zero_copy
         self.use_session = session
         self.use_shm = shm and os.environ.get("RLPS_SHM", "1") not in ("0", "false", "off")
         self.recycle = recycle
@@ -421,6 +437,10 @@ class ParameterServerClient:
             seg = self._attached.get(ref.name)
             if seg.sequence(ref.offset) != ref.sequence:
                 return None
+            if self.zero_copy:
+                views = split([Spec.from_proto(t) for t in header.tensors], seg.view(ref.offset, ref.length))
+                return Weights(header.version, views,
+                               _intact=lambda: seg.sequence(ref.offset) == ref.sequence)
             buf = self._buffer(ref.length)
             copy_bytes(memoryview(buf), seg.view(ref.offset, ref.length))
             if seg.sequence(ref.offset) != ref.sequence:
