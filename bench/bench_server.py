@@ -91,12 +91,13 @@ def _serve() -> None:
 
 # ------------------------------------------------------------------ harness
 class Server:
-    def __init__(self, workers: int, aggregator: str = "sum", optimizer: str = "sgd", barrier_timeout: float = 600):
+    def __init__(self, workers: int, aggregator: str = "sum", optimizer: str = "sgd", barrier_timeout: float = 600,
+                 extra: tuple[str, ...] = ()):
         # Port 0: the server binds any free port and prints it ("rlps server listening on
         # 127.0.0.1:PORT"); a port picked here and closed before the server binds could be taken.
         args = ["server", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
                 "--workers", str(workers), "--aggregator", aggregator, "--optimizer", optimizer,
-                "--barrier-timeout", str(barrier_timeout)]
+                "--barrier-timeout", str(barrier_timeout), *extra]
         if OVERRIDES["server"]:
             boot = f"import sys; sys.path.insert(0, {HERE!r}); import bench_server; bench_server._serve()"
             cmd = [sys.executable, "-c", boot, json.dumps(OVERRIDES)] + args

@@ -27,10 +27,10 @@ from procstat import cpu_seconds, machine_busy  # noqa: E402
 from rlps import ParameterServerClient  # noqa: E402
 
 
-def worker(address, name, rounds, params, value, ready, progress, out, exchange=False):
+def worker(address, name, rounds, params, value, ready, progress, out, exchange=False, zero_copy=False):
     init = {"w": np.zeros(params, np.float32)}
     grad = {"w": np.full(params, value, np.float32)}
-    c = ParameterServerClient(address, name=name, recycle=exchange)
+    c = ParameterServerClient(address, name=name, recycle=exchange, zero_copy=zero_copy)
     c.join(init)
     ready.wait()
     c.pull(0)
@@ -59,14 +59,18 @@ def main() -> None:
     ap.add_argument("--out", default="prof/round")
     ap.add_argument("--exchange", action="store_true",
                     help="workers call exchange() (recycling pulled buffers) instead of push() then pull()")
+    ap.add_argument("--zero-copy", action="store_true", help="clients take shared-memory weights as views")
+    ap.add_argument("--sum-dtype", default="auto", choices=("auto", "float64"), help="the server's --sum-dtype")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     ctx = mp.get_context("spawn")
-    server = Server(workers=a.workers, aggregator="sum", optimizer="sgd", barrier_timeout=600)
+    server = Server(workers=a.workers, aggregator="sum", optimizer="sgd", barrier_timeout=600,
+                    extra=("--sum-dtype", a.sum_dtype))
     try:
         ready, out, progress = ctx.Event(), ctx.Queue(), ctx.Value("i", 0)
         procs = [ctx.Process(target=worker, args=(server.address, f"p{i}", a.rounds, a.params, i + 1.0,
-                                                  ready, progress, out, a.exchange)) for i in range(a.workers)]
+                                                  ready, progress, out, a.exchange, a.zero_copy))
+                 for i in range(a.workers)]
         for p in procs:
             p.start()
         init = {"w": np.zeros(a.params, np.float32)}
