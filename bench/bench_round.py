@@ -24,8 +24,10 @@ precomputed, float32, P parameters, k workers):
   memory), two variants are measured, "tcp" (``shm=False``) and "shm"
   (``shm=True``); with an older client, one variant "default". ``--session
   on|off`` passes ``session=`` too when the constructor accepts it (default:
-  the client's own default), ``--client-kwargs JSON`` any other keyword (e.g.
-  ``{"recycle": true}``). Shared-memory segments that rlps processes leave in
+  the client's own default), ``--client-kwargs JSON`` any other keyword. A
+  client that accepts them gets ``recycle=True`` and ``zero_copy=True`` unless
+  ``--client-kwargs`` says otherwise (the PPO worker's settings: pulls reuse two
+  buffers, same-host weights are views of the server's slot). Shared-memory segments that rlps processes leave in
   /dev/shm after they exit are removed and counted (a note says so). The
   9k/45k/750k sizes use the layout of the worker's small/medium/large
   actor-critic on LunarLander-v3 continuous (13, 21 and 29 tensors); 10M and
@@ -68,8 +70,8 @@ the same round definition as above, only the rlps and ray systems:
 
 * **rlps tcp / rlps shm**: ``rlps server --aggregator sum --optimizer sgd
   --workers K --barrier-timeout 600`` in its own process; K clients
-  ``rlps.ParameterServerClient(session=True, shm=False|True, recycle=True)``
-  (plus ``--client-kwargs``), each in its own thread, spread over
+  ``rlps.ParameterServerClient(session=True, shm=False|True, recycle=True,
+  zero_copy=True)`` (plus ``--client-kwargs``), each in its own thread, spread over
   ``--large-k-procs`` worker processes (default 8, i.e. 8 × 32 threads). Per
   round each does ``w = client.exchange(v, grad, reward=1.0, loss=1.0, ...)``.
   Before the start signal every client has joined and pulled version 0 (which
@@ -467,7 +469,7 @@ def client_variants(session: str, extra: dict) -> list[tuple[str, dict]]:
     from rlps import ParameterServerClient
 
     params = inspect.signature(ParameterServerClient.__init__).parameters
-    base = dict(extra)
+    base = {**{k: True for k in ("recycle", "zero_copy") if k in params}, **extra}
     if session != "default" and "session" in params:
         base["session"] = session == "on"
     if "shm" in params:
@@ -1039,7 +1041,7 @@ def run_large_k(a, k: int, systems: list[str], run, record) -> None:
     timeout = 120 + (warm + rounds) * max(5.0, 0.1 * k)
     cells = []
     if "rlps" in systems:
-        base = {"session": True, "recycle": True, **a.client_kwargs}
+        base = {"session": True, **client_variants("on", a.client_kwargs)[0][1]}
         if a.large_k_profile:
             Path(a.large_k_profile).mkdir(parents=True, exist_ok=True)
         for variant, shm_on in (("tcp", False), ("shm", True)):
