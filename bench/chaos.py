@@ -11,7 +11,14 @@ names `chaos-w<i>`) train for `--seconds`, while a seeded RNG schedules:
     changes and their clients re-join by themselves). Only when that port cannot
     be bound again does the next life bind port 0, and then every worker is
     restarted with the new address (counted as `port_changes`);
-  * SIGSTOP of a worker for 1.5-3x the barrier timeout, then SIGCONT.
+  * SIGSTOP of a worker for 1.5-3x the barrier timeout, then SIGCONT;
+  * when run as root with `ip netns`: a link cut. The last worker runs in its
+    own network namespace `rlps-chaos-<pid>`, joined to this one by a veth pair
+    (10.214.x.y/30, nothing else is routed there), with shared memory off so
+    that its bytes cross the link; the server listens on the host end of the
+    pair and every worker connects there. A cut takes the host end down for
+    1.5-3x the barrier timeout, then up again. The namespace (and with it the
+    pair) is deleted at the end, whatever happens.
 
 Every server life appends to its own round log (`rounds-<life>.jsonl`) and the
 harness polls GetStatus once a second. At the end it checks:
@@ -22,6 +29,10 @@ harness polls GetStatus once a second. At the end it checks:
                   (first version logged after it) + 1 <= --checkpoint-interval
   unique          no worker id twice in one round; GetStatus never lists more
                   members than there are worker names
+  link cuts       rounds go on during each cut without the cut worker, no push of
+                  it arrives while its link is down (from 1 s after the cut), and
+                  it pushes again within --rejoin-bound seconds of the link
+                  coming back
   rejoin          every killed worker has an accepted push within
                   --rejoin-bound seconds of its kill (time = the push's arrival,
                   wall - duration + lag of the round it was folded into)
@@ -50,6 +61,7 @@ import json
 import os
 import random
 import re
+import shutil
 import signal
 import statistics
 import subprocess
@@ -84,6 +96,61 @@ def child_env() -> dict[str, str]:
     return env
 
 
+# ----------------------------------------------------------------------------- network
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    r = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    if check and r.returncode != 0:
+        raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
+    return r
+
+
+class Net:
+    """One network namespace for one worker, joined to this namespace by a veth pair whose
+    host end can be taken down (the link cut). Names and the /30 subnet come from the PID."""
+
+    def __init__(self) -> None:
+        pid = os.getpid()
+        self.ns, self.host_if, self.ns_if = f"rlps-chaos-{pid}", f"rch{pid}", f"rcn{pid}"
+        a, b = (pid // 64) % 256, (pid % 64) * 4
+        self.host_ip, self.ns_ip = f"10.214.{a}.{b + 1}", f"10.214.{a}.{b + 2}"
+        self.built = False
+
+    @staticmethod
+    def unavailable() -> str | None:
+        """Why link cuts cannot run here (None: they can)."""
+        if os.geteuid() != 0:
+            return "not root"
+        if shutil.which("ip") is None or ip("netns", "list", check=False).returncode != 0:
+            return "`ip netns` is not available"
+        return None
+
+    def build(self) -> None:
+        self.built = True  # from the first command on: close() removes whatever exists
+        ip("netns", "add", self.ns)
+        ip("-n", self.ns, "link", "set", "lo", "up")
+        ip("link", "add", self.host_if, "type", "veth", "peer", "name", self.ns_if)
+        ip("link", "set", self.ns_if, "netns", self.ns)
+        ip("addr", "add", f"{self.host_ip}/30", "dev", self.host_if)
+        ip("-n", self.ns, "addr", "add", f"{self.ns_ip}/30", "dev", self.ns_if)
+        ip("link", "set", self.host_if, "up")
+        ip("-n", self.ns, "link", "set", self.ns_if, "up")
+
+    def wrap(self, cmd: list[str]) -> list[str]:
+        """`cmd` run inside the namespace (`ip netns exec` execs it: the PID stays the same)."""
+        return [shutil.which("ip") or "ip", "netns", "exec", self.ns, *cmd]
+
+    def set_link(self, up: bool) -> None:
+        ip("link", "set", self.host_if, "up" if up else "down")
+
+    def close(self) -> None:
+        if not self.built:
+            return
+        ip("link", "del", self.host_if, check=False)  # deletes both ends
+        ip("netns", "del", self.ns, check=False)
+        self.built = False
+
+
 # ----------------------------------------------------------------------------- processes
 
 @dataclass
@@ -97,6 +164,8 @@ class Slot:
     up: bool = False            # it has had an accepted push since `started`
     stalled_until: float = 0.0  # monotonic end of a SIGSTOP, 0 when running
     starts: int = 0
+    netns: bool = False         # runs in the link-cut namespace (shared memory off)
+    cut_until: float = 0.0      # monotonic end of a link cut, 0 when the link is up
 
 
 @dataclass
@@ -126,6 +195,13 @@ class Chaos:
         self.out.mkdir(parents=True, exist_ok=True)
         self.ckpt = self.out / "checkpoints"
         self.slots = [Slot(f"chaos-w{i}", self.out / f"worker-{i}.log") for i in range(a.workers)]
+        self.net: Net | None = None
+        self.netns_note = Net.unavailable() if a.link_cuts else "no link cuts asked for"
+        if self.netns_note is None:
+            self.net = Net()
+            self.slots[-1].netns = True
+        self.host = self.net.host_ip if self.net else "127.0.0.1"
+        self.cuts: list[dict] = []
         self.lives: list[Life] = []
         self.started_pids: list[int] = []  # every PID this harness started, in order
         self.port: int | None = None
@@ -136,7 +212,7 @@ class Chaos:
         self.stalls: list[dict] = []
         self.server_kills: list[dict] = []
         self.violations: list[str] = []
-        self.skipped = {"worker_kill": 0, "server_kill": 0, "stall": 0}
+        self.skipped = {"worker_kill": 0, "server_kill": 0, "stall": 0, "link_cut": 0}
         self.max_members = 0
         self._status_stub = None
         self._status_channel = None
@@ -155,12 +231,14 @@ class Chaos:
         for i in range(n):
             s0 = lo + (hi - lo) * i / n
             plan.append((self.rng.uniform(s0 + 0.1 * (hi - lo) / n, s0 + 0.9 * (hi - lo) / n), "server_kill"))
+        # drawn last, so that the other faults fall where they did before link cuts existed
+        plan += [(self.rng.uniform(lo, hi), "link_cut") for _ in range(a.link_cuts if self.net else 0)]
         return sorted(plan)
 
     # ------------------------------------------------------------------ server
     def server_cmd(self, port: int, resume: bool, rounds: Path) -> list[str]:
         a = self.a
-        cmd = [sys.executable, "-m", "rlps.cli", "server", "--host", "127.0.0.1", "--port", str(port),
+        cmd = [sys.executable, "-m", "rlps.cli", "server", "--host", self.host, "--port", str(port),
                "--metrics-port", "0", "--no-tensorboard", "--workers", str(a.workers),
                "--min-workers", str(a.min_workers), "--barrier-timeout", str(a.barrier_timeout),
                "--aggregator", a.aggregator, "--seed", str(a.seed), "--checkpoint-dir", str(self.ckpt),
@@ -248,7 +326,7 @@ class Chaos:
     # ------------------------------------------------------------------ workers
     def worker_cmd(self, s: Slot) -> list[str]:
         a = self.a
-        return [sys.executable, "-m", "rlps.cli", "worker", "--server", f"127.0.0.1:{self.port}",
+        return [sys.executable, "-m", "rlps.cli", "worker", "--server", f"{self.host}:{self.port}",
                 "--name", s.name, "--seed", str(a.seed), "--env", "CartPole-v1", "--metrics-port", "0",
                 "--connect-timeout", "60", "--torch-threads", "1"]
 
@@ -256,8 +334,12 @@ class Chaos:
         f = open(s.log, "a")
         f.write(f"\n--- chaos: start {s.starts} at {time.time():.3f}\n")
         f.flush()
-        s.proc = subprocess.Popen(with_parent(self.worker_cmd(s)), stdout=f, stderr=subprocess.STDOUT,
-                                  env=child_env(), start_new_session=True)
+        cmd, env = self.worker_cmd(s), child_env()
+        if s.netns:
+            cmd = self.net.wrap(cmd)
+            env["RLPS_SHM"] = "0"  # its bytes cross the link
+        s.proc = subprocess.Popen(with_parent(cmd), stdout=f, stderr=subprocess.STDOUT, env=env,
+                                  start_new_session=True)
         f.close()
         self.started_pids.append(s.proc.pid)
         s.started, s.up, s.stalled_until = time.time(), False, 0.0
@@ -288,7 +370,7 @@ class Chaos:
 
     def eligible(self) -> list[Slot]:
         return [s for s in self.slots if s.proc is not None and s.proc.poll() is None and s.up
-                and not s.stalled_until]
+                and not s.stalled_until and not s.cut_until]
 
     def kill_worker(self) -> bool:
         ok = self.eligible()
@@ -324,6 +406,27 @@ class Chaos:
                     if st["name"] == s.name and st["resumed"] is None:
                         st["resumed"] = time.time()
                 self.event("cont", name=s.name)
+
+    def link_cut(self) -> bool:
+        ok = [s for s in self.eligible() if s.netns]
+        if not ok or self.life.ready is None:
+            return False
+        s = ok[0]
+        seconds = self.a.barrier_timeout * self.rng.uniform(1.5, 3.0)
+        self.net.set_link(False)
+        s.cut_until = time.monotonic() + seconds
+        self.cuts.append({"name": s.name, "wall": time.time(), "seconds": round(seconds, 2), "restored": None,
+                          "dropped": False, "rounds_during": 0, "pushes_during": 0, "next_push": None})
+        self.event("link_cut", name=s.name, seconds=round(seconds, 2))
+        return True
+
+    def end_cuts(self, force: bool = False) -> None:
+        for s in self.slots:
+            if s.cut_until and (force or time.monotonic() >= s.cut_until):
+                self.net.set_link(True)
+                s.cut_until = 0.0
+                self.cuts[-1]["restored"] = time.time()
+                self.event("link_up", name=s.name)
 
     # ------------------------------------------------------------------ observation
     def read_rounds(self, life: Life) -> None:
@@ -367,7 +470,7 @@ class Chaos:
         if self._status_port != (life.index, life.port):
             if self._status_channel is not None:
                 self._status_channel.close()
-            self._status_channel = grpc.insecure_channel(f"127.0.0.1:{life.port}")
+            self._status_channel = grpc.insecure_channel(f"{self.host}:{life.port}")
             self._status_stub = pb_grpc.ParameterServerStub(self._status_channel)
             self._status_port = (life.index, life.port)
         try:
@@ -389,9 +492,16 @@ class Chaos:
 
     def run(self) -> dict:
         a = self.a
+        if self.net:
+            try:
+                self.net.build()
+            except RuntimeError as e:  # e.g. no veth in this kernel: run without link cuts, and say so
+                self.net.close()
+                self.net, self.netns_note, self.host = None, f"cannot build the namespace: {e}", "127.0.0.1"
+                self.slots[-1].netns = False
         plan = self.schedule()
         (self.out / "plan.json").write_text(json.dumps(plan))
-        done = {"worker_kill": 0, "server_kill": 0, "stall": 0}
+        done = {"worker_kill": 0, "server_kill": 0, "stall": 0, "link_cut": 0}
         try:
             self.start_server(0, resume=False)
             while time.monotonic() - self.t0 < a.seconds:
@@ -400,12 +510,14 @@ class Chaos:
                 self.read_rounds(self.life)
                 self.supervise_workers()
                 self.end_stalls()
+                self.end_cuts()
                 keep = []
                 for t, kind in plan:
                     if t > now:
                         keep.append((t, kind))
                         continue
-                    act = {"worker_kill": self.kill_worker, "server_kill": self.kill_server, "stall": self.stall}[kind]
+                    act = {"worker_kill": self.kill_worker, "server_kill": self.kill_server, "stall": self.stall,
+                           "link_cut": self.link_cut}[kind]
                     if act():
                         done[kind] += 1
                     elif now - t > a.postpone_limit or now > a.seconds - a.cooldown:
@@ -428,6 +540,8 @@ class Chaos:
         self.stop_wall = time.time()
         with contextlib.suppress(Exception):
             self.end_stalls(force=True)
+        with contextlib.suppress(Exception):
+            self.end_cuts(force=True)
         procs = [s.proc for s in self.slots if s.proc is not None] + [life.proc for life in self.lives]
         for p in procs:
             with contextlib.suppress(Exception):
@@ -445,6 +559,8 @@ class Chaos:
                     p.wait()
         if self._status_channel is not None:
             self._status_channel.close()
+        if self.net:
+            self.net.close()
 
     # ------------------------------------------------------------------ checks
     def analyse(self, done: dict) -> dict:
@@ -503,6 +619,21 @@ class Chaos:
                 v.append(f"{st['name']} never pushed again after its SIGCONT")
             elif st["next_push"] is not None and st["next_push"] > a.rejoin_bound:
                 v.append(f"{st['name']} pushed again only {st['next_push']} s after its SIGCONT")
+        for cut in self.cuts:
+            hi = cut["restored"] or end
+            cut["rounds_during"] = sum(1 for r in merged if cut["wall"] <= r["wall"] <= hi)
+            cut["dropped"] = any(cut["name"] in r.get("dropped", []) for r in merged if cut["wall"] <= r["wall"])
+            cut["pushes_during"] = sum(1 for p in pushes.get(cut["name"], []) if cut["wall"] + 1.0 < p < hi)
+            nxt = [p for p in pushes.get(cut["name"], []) if p > hi]
+            cut["next_push"] = round(min(nxt) - hi, 2) if nxt else None
+            if cut["pushes_during"]:
+                v.append(f"{cut['name']} pushed {cut['pushes_during']} times while its link was down")
+            if cut["rounds_during"] == 0:
+                v.append(f"no round closed during the {cut['seconds']} s link cut of {cut['name']}")
+            if cut["next_push"] is None and end - hi > a.rejoin_bound:
+                v.append(f"{cut['name']} never pushed again after its link came back")
+            elif cut["next_push"] is not None and cut["next_push"] > a.rejoin_bound:
+                v.append(f"{cut['name']} pushed again only {cut['next_push']} s after its link came back")
         rejoins = [k["rejoin"] for k in self.kills if k["rejoin"] is not None]
         # reward: the `rlps train` rule over rollouts, across lives in wall-time order
         merged.sort(key=lambda r: r["wall"])
@@ -524,6 +655,10 @@ class Chaos:
         summary = {
             "seconds": a.seconds, "seed": a.seed, "out": str(self.out),
             "worker_kills": done["worker_kill"], "server_kills": done["server_kill"], "stalls": done["stall"],
+            "link_cuts": done.get("link_cut", 0), "netns": self.net is not None, "netns_note": self.netns_note,
+            "netns_name": self.net.ns if self.net else None,
+            "link_cut_details": [{k: c[k] for k in ("name", "seconds", "dropped", "rounds_during", "pushes_during",
+                                                    "next_push")} for c in self.cuts],
             "resumes": len(self.lives) - 1, "skipped": self.skipped, "port_changes": self.port_changes,
             "worker_starts": sum(s.starts for s in self.slots),
             "rounds": len(merged), "final_version": merged[-1]["version"] if merged else None,
@@ -563,6 +698,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--server-kills", type=int, default=None, help="planned server kill -9s (default: seconds / 150, "
                                                                   "at least 1)")
     p.add_argument("--stalls", type=int, default=None, help="planned SIGSTOP stalls (default: seconds / 60, >= 1)")
+    p.add_argument("--link-cuts", type=int, default=None,
+                   help="planned link cuts of the last worker's network namespace (root only; default: seconds / 75, "
+                        ">= 1; 0 turns the namespace off)")
     p.add_argument("--warmup", type=float, default=15.0, help="seconds without faults at the start")
     p.add_argument("--cooldown", type=float, default=None,
                    help="seconds without faults at the end (default: the rejoin bound, at most a quarter of the run)")
@@ -582,6 +720,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         a.server_kills = max(1, int(a.seconds // 150))
     if a.stalls is None:
         a.stalls = max(1, int(a.seconds // 60))
+    if a.link_cuts is None:
+        a.link_cuts = max(1, int(a.seconds // 75))
     if a.cooldown is None:
         a.cooldown = min(a.rejoin_bound, a.seconds / 4)
     if a.min_workers > a.workers - 1:

@@ -29,6 +29,7 @@ import chaos  # noqa: E402
 SECONDS = 150
 INTERVAL = 10
 ARGS = ["--seconds", str(SECONDS), "--seed", "0", "--worker-kills", "14", "--server-kills", "1", "--stalls", "1",
+        "--link-cuts", "1",
         "--checkpoint-interval", str(INTERVAL), "--barrier-timeout", "3", "--rejoin-bound", "60"]
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(SECONDS + 240)]
@@ -94,6 +95,23 @@ def test_the_stalled_worker_is_dropped_and_comes_back(run):
         assert st["next_push"] is not None and st["next_push"] <= 60, st
 
 
+def test_a_cut_link_drops_the_worker_and_it_comes_back(run):
+    """As root: the last worker runs in its own network namespace behind a veth pair; with the
+    link down it pushes nothing, the others go on without it, and it pushes again once the link
+    is back. The namespace is gone afterwards."""
+    import subprocess as sp
+
+    s = run["summary"]
+    if os.geteuid() != 0:
+        pytest.skip("link cuts need root (network namespaces)")
+    assert s["netns"] and s["link_cuts"] >= 1, s  # root here: the namespace must have been built
+    for c in s["link_cut_details"]:
+        assert c["pushes_during"] == 0, c
+        assert c["rounds_during"] >= 1 and c["dropped"], c
+        assert c["next_push"] is not None and c["next_push"] <= 60, c
+    assert s["netns_name"] not in sp.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+
+
 def test_the_run_still_reaches_cartpoles_threshold(run):
     s = run["summary"]
     assert s["threshold"] == 195 and s["threshold_reached"], s
@@ -123,7 +141,7 @@ def _record(version, ids, wall, steps=2000, reward=10.0):
             "workers": [{"id": i, "lag": 0.1} for i in ids]}
 
 
-def _checker(tmp_path, lives, kills=(), rejoin_bound=60.0):
+def _checker(tmp_path, lives, kills=(), rejoin_bound=60.0, cuts=()):
     a = chaos.parse_args(["--seconds", "100", "--checkpoint-interval", "10", "--out", str(tmp_path),
                           "--rejoin-bound", str(rejoin_bound)])
     c = chaos.Chaos(a)
@@ -131,6 +149,7 @@ def _checker(tmp_path, lives, kills=(), rejoin_bound=60.0):
         c.lives.append(chaos.Life(i, tmp_path / "s.log", tmp_path / f"r{i}.jsonl", None, 1000.0,
                                   killed=2000.0 if i < len(lives) - 1 else None, records=records))
     c.kills = [dict(k) for k in kills]
+    c.cuts = [dict(k) for k in cuts]
     c.stop_wall = 1100.0
     return c.analyse({"worker_kill": len(kills), "server_kill": len(lives) - 1, "stall": 0})
 
@@ -151,6 +170,14 @@ def test_the_checker_sees_each_kind_of_violation(tmp_path):
     assert any("pushed again only after" in v for v in late["violations"])
     gone = _checker(tmp_path, [good], kills=[{"name": "c", "wall": 1000.0, "rejoin": None}])
     assert any("never pushed again" in v for v in gone["violations"])
+    cut = {"name": "a", "wall": 1010.0, "seconds": 6.0, "restored": 1016.0}
+    leaky = _checker(tmp_path, [good], cuts=[cut])["violations"]  # "a" pushed in every round meanwhile
+    assert any("pushed 5 times while its link was down" in v for v in leaky), leaky
+    alone = [r if not 1010 < r["wall"] < 1017 else _record(r["version"], ["b"], r["wall"], reward=300)
+             for r in good]
+    assert _checker(tmp_path, [alone], cuts=[cut])["violations"] == []
+    idle = [r for r in alone if not 1010 <= r["wall"] <= 1016]
+    assert any("no round closed during" in v for v in _checker(tmp_path, [idle], cuts=[cut])["violations"])
 
 
 def test_children_die_with_the_harness(tmp_path):

@@ -29,16 +29,12 @@ import pytest
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(300)]
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from chaos import ip  # noqa: E402  (one helper for `ip`, shared with the chaos soak's link cuts)
+
 RLPS = str(Path(sys.executable).with_name("rlps"))
 BARRIER_TIMEOUT = 5.0
 PORT = 50051
-
-
-def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    r = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
-    if check and r.returncode != 0:
-        raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
-    return r
 
 
 class Net:
