@@ -241,6 +241,42 @@ def test_concurrent_shm_pushes_of_one_client(token_server):
     assert np.array_equal(got, want)
 
 
+def test_a_push_cut_short_by_an_oversized_message_is_refused_and_changes_nothing(token_server):
+    """Header, half the data, then a message over gRPC's receive limit: gRPC core fails the
+    call with RESOURCE_EXHAUSTED and the server's handler sees its request stream simply end,
+    so the server refuses the push as wrong_length (counted in rlps_rejected_requests_total)
+    while the client sees RESOURCE_EXHAUSTED. This is why bench/fuzz.py's long run counted
+    more wrong_length refusals on the server than its clients saw (docs/reliability.md). The
+    push is not counted and the weights do not change."""
+    s, ch = token_server
+    init = fuzz.initial_weights(0)
+    a = ParameterServerClient(s.address, name="a", token=fuzz.TOKEN, shm=False)
+    a.join(init, statistics=fuzz.STATS)
+    a.propose_initial(init)
+    stub = pb_grpc.ParameterServerStub(ch)
+    b = stub.Join(pb.JoinRequest(name="b"), timeout=5, metadata=fuzz.AUTH)
+    def rejected() -> float:
+        return s.core.metrics.registry.get_sample_value("rlps_rejected_requests_total",
+                                                        {"reason": "wrong_length"}) or 0.0
+
+    before, weights = rejected(), a.pull(0).tensors["w"].copy()
+    payload = fuzz.payload(init)
+    hdr = pb.PushHeader(worker_id=b.worker_id, version=0, kind=pb.GRADIENT, tensors=fuzz.layout_specs(init))
+    msgs = [pb.PushChunk(header=hdr), pb.PushChunk(data=payload[:len(payload) // 2]),
+            pb.PushChunk(data=bytes(9 << 20))]
+    with pytest.raises(grpc.RpcError) as e:
+        stub.PushGradient(iter(msgs), timeout=5, metadata=fuzz.AUTH)
+    assert e.value.code() == C.RESOURCE_EXHAUSTED
+    deadline = time.monotonic() + 10  # the handler's refusal follows the client's error
+    while rejected() == before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    st = stub.GetStatus(pb.StatusRequest(), timeout=5, metadata=fuzz.AUTH)
+    assert rejected() == before + 1
+    assert {w.worker_id: w.pushes for w in st.workers}[b.worker_id] == 0 and st.version == 0
+    assert a.pull(0).tensors["w"].tobytes() == weights.tobytes()
+    a.close()
+
+
 @pytest.mark.xfail(strict=True, reason="server/servicer.py + grpc aio: when a message over the receive limit "
                                        "follows a complete push, the request stream just ends; the push is folded "
                                        "although the client got RESOURCE_EXHAUSTED")
