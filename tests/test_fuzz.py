@@ -241,6 +241,17 @@ def test_concurrent_shm_pushes_of_one_client(token_server):
     assert np.array_equal(got, want)
 
 
+def _client_and_raw_member(s, ch):
+    """The initial weights, a client "a" that proposed them, a raw stub and the JoinResponse of
+    a second member "b" that the test drives by hand."""
+    init = fuzz.initial_weights(0)
+    a = ParameterServerClient(s.address, name="a", token=fuzz.TOKEN, shm=False)
+    a.join(init, statistics=fuzz.STATS)
+    a.propose_initial(init)
+    stub = pb_grpc.ParameterServerStub(ch)
+    return init, a, stub, stub.Join(pb.JoinRequest(name="b"), timeout=5, metadata=fuzz.AUTH)
+
+
 def test_a_push_cut_short_by_an_oversized_message_is_refused_and_changes_nothing(token_server):
     """Header, half the data, then a message over gRPC's receive limit: gRPC core fails the
     call with RESOURCE_EXHAUSTED and the server's handler sees its request stream simply end,
@@ -249,12 +260,8 @@ def test_a_push_cut_short_by_an_oversized_message_is_refused_and_changes_nothing
     more wrong_length refusals on the server than its clients saw (docs/reliability.md). The
     push is not counted and the weights do not change."""
     s, ch = token_server
-    init = fuzz.initial_weights(0)
-    a = ParameterServerClient(s.address, name="a", token=fuzz.TOKEN, shm=False)
-    a.join(init, statistics=fuzz.STATS)
-    a.propose_initial(init)
-    stub = pb_grpc.ParameterServerStub(ch)
-    b = stub.Join(pb.JoinRequest(name="b"), timeout=5, metadata=fuzz.AUTH)
+    init, a, stub, b = _client_and_raw_member(s, ch)
+
     def rejected() -> float:
         return s.core.metrics.registry.get_sample_value("rlps_rejected_requests_total",
                                                         {"reason": "wrong_length"}) or 0.0
@@ -282,12 +289,7 @@ def test_a_push_cut_short_by_an_oversized_message_is_refused_and_changes_nothing
                                        "although the client got RESOURCE_EXHAUSTED")
 def test_push_that_fails_with_resource_exhausted_is_not_counted(token_server):
     s, ch = token_server
-    init = fuzz.initial_weights(0)
-    a = ParameterServerClient(s.address, name="a", token=fuzz.TOKEN, shm=False)
-    a.join(init, statistics=fuzz.STATS)
-    a.propose_initial(init)
-    stub = pb_grpc.ParameterServerStub(ch)
-    b = stub.Join(pb.JoinRequest(name="b"), timeout=5, metadata=fuzz.AUTH)
+    init, a, stub, b = _client_and_raw_member(s, ch)
     a.push(0, fuzz.grads_for(0, "a", 0))
     hdr = pb.PushHeader(worker_id=b.worker_id, version=0, kind=pb.GRADIENT, tensors=fuzz.layout_specs(init))
     msgs = [pb.PushChunk(header=hdr), pb.PushChunk(data=fuzz.payload(init)), pb.PushChunk(data=bytes(9 << 20))]
