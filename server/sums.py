@@ -195,7 +195,7 @@ class RoundSums:
         PARAMETER tensors are summed in float32 (statistics and float64 tensors stay float64)."""
         self.specs = list(specs)
         self.weighted = weighted
-        narrow = not (exact or weighted)
+        narrow = self._narrow = not (exact or weighted)
         self.offsets: dict[str, int] = {}  # in the layout's element order (runs are contiguous here)
         # Each tensor's sums live in one of two lanes, float64 (0) or float32 (1), at its own
         # offset there; a run (one dtype and role) never crosses lanes.
@@ -218,7 +218,7 @@ class RoundSums:
         self.count = 0
 
     def _lane(self, parameter: bool, dtype: int) -> int:
-        return int(self.s0_narrow.size > 0 and parameter and dtype != pb.FLOAT64)
+        return int(self._narrow and parameter and dtype != pb.FLOAT64)  # as assigned in __init__
 
     def _s0(self, off: int, n: int, parameter: bool, dtype: int) -> np.ndarray:
         """The S0 elements of the n layout elements from `off` (one run or tensor)."""

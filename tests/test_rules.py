@@ -242,6 +242,10 @@ def test_unweighted_sums_add_float32_parameters_in_float32(n):
         assert got[k].tobytes() == want64[k].tobytes()
     assert narrow.statistics()["n"].tobytes() == exact.statistics()["n"].tobytes()
     assert by_run.s0_narrow.tobytes() == narrow.s0_narrow.tobytes() and by_run.s0.tobytes() == narrow.s0.tobytes()
+    # a narrow lane that holds no element (only an empty float32 tensor) still folds and merges
+    empty = RoundSums([layout[1], layout[4]], weighted=False, exact=False)
+    empty.fold({"e": pushes[0]["e"], "d": pushes[0]["d"]}, 0.0)
+    assert empty.merged(0.0, 1.0)["d"].tobytes() == pushes[0]["d"].tobytes()
     # weighted rules ignore exact=False: S0 and S1 stay float64
     w = RoundSums(layout, weighted=True, exact=False)
     assert w.s0_narrow.size == 0 and w.s0.dtype == np.float64 and w.s0.size == n + 13
