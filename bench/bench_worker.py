@@ -120,12 +120,23 @@ def learn_local(seed: int, lr: float, budget: float) -> dict:
     return hits
 
 
-def learn_distributed(workers: int, seed: int, lr: float, budget: float) -> dict:
+def split_rollout(workers: int) -> list[str]:
+    """Worker flags that split the single process's rollout over the workers (strong scaling):
+    each collects 1/k of its env steps and of its finished episodes, so that one round merges
+    as many samples as one step of the single process takes."""
+    cfg = PPOConfig()
+    return ["--min-steps", str(-(-cfg.min_steps // workers)), "--min-episodes", str(-(-cfg.min_episodes // workers))]
+
+
+def learn_distributed(workers: int, seed: int, lr: float, budget: float, split: bool = False) -> dict:
     """Time to the thresholds of the distributed loop, counted like the local one: from the
     moment training starts (the run's initial weights are on the server, every worker process
     has imported its stack and joined) to the round whose window reaches the threshold,
     using the round log's wall clock. Process start-up (about 2 s of imports) is reported
-    apart, as it is a cost of the worker processes, not of a round."""
+    apart, as it is a cost of the worker processes, not of a round.
+
+    ``split``: each worker collects 1/k of the single process's rollout (``split_rollout``)
+    instead of a whole one; the window then spans 5 merged rounds either way."""
     from rlps.server.app import ServerConfig, ServerHandle
     from rlps.server.core import Settings
 
@@ -137,7 +148,8 @@ def learn_distributed(workers: int, seed: int, lr: float, budget: float) -> dict
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
             spawned = time.time()
             procs = [subprocess.Popen([sys.executable, "-m", "rlps.worker", "--server", server.address,
-                                       "--name", f"w{i}", "--quiet"], env=env,
+                                       "--name", f"w{i}", "--quiet", *(split_rollout(workers) if split else [])],
+                                      env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                      for i in range(workers)]
             hits: dict = {t: None for t in THRESHOLDS}
@@ -178,6 +190,8 @@ def learn(args: argparse.Namespace) -> None:
         rows = [("local (1 process)", learn_local(seed, args.lr, args.budget))]
         for n in args.workers:
             rows.append((f"rlps, {n} workers", learn_distributed(n, seed, args.lr, args.budget)))
+            if args.split:
+                rows.append((f"rlps, {n} split", learn_distributed(n, seed, args.lr, args.budget, split=True)))
         base = rows[0][1][THRESHOLDS[-1]]
         for name, hits in rows:
             h = hits[THRESHOLDS[-1]]
@@ -195,6 +209,8 @@ def main() -> None:
     ap.add_argument("--learn", action="store_true", help="also time local vs distributed PPO to the CartPole thresholds")
     ap.add_argument("--workers", type=int, nargs="+", default=[2, 4])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1])
+    ap.add_argument("--split", action=argparse.BooleanOptionalAction, default=True,
+                    help="also run each worker count with the single process's rollout split over the workers")
     ap.add_argument("--lr", type=float, default=PPOConfig().lr)
     ap.add_argument("--budget", type=float, default=90.0, help="seconds per run")
     args = ap.parse_args()

@@ -233,22 +233,22 @@ class Claims:
                         iv = _interval(smp[rule])
                     self._row(f"{c.env}: {rule_label(rule)} {name} % of Baseline-sum", paper, f"{paper:.2f} %",
                               point, iv, 100.0)
-                    self._difference_row(c, rule, score, name, paper)
+                    d = 0 if abs(paper - 100.0) <= EQUIVALENCE_MARGIN else (1 if paper > 100.0 else -1)
+                    self._difference_row(c.env, c, rule, score, name, d, f"{paper:.2f} %")
 
-    def _difference_row(self, c: Cell, rule: str, score: str, name: str, paper: float) -> None:
+    def _difference_row(self, label: str, c: Cell, rule: str, score: str, name: str, d: int, paper_text: str) -> None:
         """The same claim as a difference of means in reward units, rule minus Baseline-sum: always
         defined (the paper's % is not when Baseline-sum is near or below the other rules' rewards),
-        so its half-width is the smallest difference these seeds could detect. Direction: the
-        paper's % against 100; a no-difference claim's margin is 2 % of |Baseline-sum's mean|."""
+        so its half-width is the smallest difference these seeds could detect. ``d``: the claimed
+        direction (+1 higher, -1 lower, 0 no difference, whose margin is 2 % of |Baseline-sum's mean|)."""
         s, b = c.rules.get(rule), c.rules.get(BASELINE)
         if s is None or b is None:
             return
         x, y = getattr(s, score), getattr(b, score)
         iv = _interval(diff_samples(x, y, self.reps, self._seed())) if _enough(s, b) else (None, None)
-        d = 0 if abs(paper - 100.0) <= EQUIVALENCE_MARGIN else (1 if paper > 100.0 else -1)
         margin = EQUIVALENCE_MARGIN / 100.0 * abs(float(y.mean()))
-        self._row(f"{c.env}: {rule_label(rule)} {name} - Baseline-sum {name}", None,
-                  f"{'higher' if d > 0 else 'lower' if d < 0 else 'equal'} ({paper:.2f} %)", float(x.mean() - y.mean()),
+        self._row(f"{label}: {rule_label(rule)} {name} - Baseline-sum {name}", None,
+                  f"{'higher' if d > 0 else 'lower' if d < 0 else 'equal'} ({paper_text})", float(x.mean() - y.mean()),
                   iv, 0.0, d, unit="", note="reward units" + (f"; margin ±{margin:.2f}" if d == 0 else ""),
                   margin=margin if d == 0 else None)
 
@@ -325,7 +325,9 @@ class Claims:
                               note="reward units")
 
     def network_rows(self) -> None:
-        """Figures LunarMid / LunarLarge: L-Weighted above Baseline-sum, R-Weighted "very similar"."""
+        """Figures LunarMid / LunarLarge: L-Weighted above Baseline-sum, R-Weighted "very similar",
+        as % of Baseline-sum and as differences in reward units (the % is undefined when
+        Baseline-sum's mean is near zero or negative, as for the large network here)."""
         for c in self.other:
             have = self._have(c)
             if BASELINE not in have:
@@ -342,6 +344,7 @@ class Claims:
                         iv = _interval(smp[rule])
                     self._row(f"{c.env} ({c.net} network): {rule_label(rule)} {name} % of Baseline-sum", None, txt,
                               point, iv, 100.0, d)
+                    self._difference_row(f"{c.env} ({c.net} network)", c, rule, score, name, d, "no figure")
 
     def steps_rows(self) -> None:
         """Table converge: 100 x Baseline-sum's steps to the threshold / the rule's."""

@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -276,18 +277,13 @@ def test_decide_known_answers():
     assert claims.decide(None, None, 100.0, paper=160.0).label == claims.UNDECIDED
 
 
-def test_claims_on_synthetic_runs_of_known_answers(tmp_path):
-    """Ten seeds each on a LunarLander-like cell: L-Weighted clearly ahead of Baseline-sum (positive
-    rewards, so % = ratio): the claimed direction is supported, and the smallest detectable
-    difference is the interval's half-width."""
-    exp = tmp_path / "exp"
-    g = gridmod.Grid(name="k", envs=[gridmod.EnvSpec(id="HalfCheetah-v5", max_rounds=50)],
-                     blocks=[gridmod.Block(("HalfCheetah-v5",), ("sum", "r-weighted", "l-weighted"), ("small",), tuple(range(10)))])
+def synthetic_runs(exp: Path, g, level: dict[str, float], seed: int) -> None:
+    """Every run of grid ``g`` as a complete 50-round log at its rule's ``level`` plus a per-run
+    offset of seed noise (sd 20), saved as an experiment in ``exp``."""
     runs = g.runs()
     exp.mkdir()
     store.save_experiment(exp, None, g, runs, ["rlps", "train"])
-    rng = np.random.default_rng(0)
-    level = {"sum": 1000.0, "r-weighted": 1000.0, "l-weighted": 1100.0}  # paper: L 109.84 %, R 99.67 %
+    rng = np.random.default_rng(seed)
     for r in runs:
         rd = r.run_dir(exp)
         rd.mkdir(parents=True)
@@ -296,6 +292,17 @@ def test_claims_on_synthetic_runs_of_known_answers(tmp_path):
             for i in range(50):
                 f.write(json.dumps({"round": i, "env_steps": 1000 * (i + 1), "reward_mean": level[r.rule] + noise}) + "\n")
         (rd / "done.json").write_text(json.dumps({"reason": "round budget 50 used", "complete": True}))
+
+
+def test_claims_on_synthetic_runs_of_known_answers(tmp_path):
+    """Ten seeds each on a LunarLander-like cell: L-Weighted clearly ahead of Baseline-sum (positive
+    rewards, so % = ratio): the claimed direction is supported, and the smallest detectable
+    difference is the interval's half-width."""
+    exp = tmp_path / "exp"
+    g = gridmod.Grid(name="k", envs=[gridmod.EnvSpec(id="HalfCheetah-v5", max_rounds=50)],
+                     blocks=[gridmod.Block(("HalfCheetah-v5",), ("sum", "r-weighted", "l-weighted"), ("small",), tuple(range(10)))])
+    # paper: L 109.84 %, R 99.67 %
+    synthetic_runs(exp, g, {"sum": 1000.0, "r-weighted": 1000.0, "l-weighted": 1100.0}, seed=0)
     md = run_report(exp, tmp_path / "out", "--no-figures")
     claims_part = md[md.index("## The paper's claims"):md.index("## Definitions")]
     row = next(line for line in claims_part.splitlines() if line.startswith("| HalfCheetah-v5: L-Weighted R̄ %"))
@@ -309,3 +316,24 @@ def test_claims_on_synthetic_runs_of_known_answers(tmp_path):
     assert "**supported**" in row and "higher (109.84 %)" in row, row
     point = float(row.split("|")[3].split("[")[0].replace(",", ""))
     assert 60 < point < 140, row
+
+
+def test_network_claims_in_reward_units_where_the_percent_is_undefined(tmp_path):
+    """The large-network case: Baseline-sum's mean reward is negative, so the paper's % of it is
+    undefined, but the difference of means in reward units is not. L-Weighted 150 above
+    Baseline-sum with seed noise 20 gives a supported "higher" row; R-Weighted at the same level
+    as Baseline-sum cannot contradict "about equal"."""
+    exp = tmp_path / "exp"
+    g = gridmod.Grid(name="n", envs=[replace(gridmod.LUNAR, max_rounds=50)],
+                     blocks=[gridmod.Block((gridmod.LUNAR.label,), ("sum", "r-weighted", "l-weighted"), ("small", "large"),
+                                           tuple(range(5)))])
+    synthetic_runs(exp, g, {"sum": -400.0, "r-weighted": -400.0, "l-weighted": -250.0}, seed=1)
+    md = run_report(exp, tmp_path / "out", "--no-figures")
+    lines = md[md.index("## The paper's claims"):md.index("## Definitions")].splitlines()
+    label = f"| {gridmod.LUNAR.label} (large network):"
+    row = next(x for x in lines if x.startswith(f"{label} L-Weighted R̄ - Baseline-sum R̄ |"))
+    assert "**supported**" in row and "higher (no figure)" in row, row
+    point = float(row.split("|")[3].split("[")[0].replace(",", ""))
+    assert 100 < point < 200, row
+    row = next(x for x in lines if x.startswith(f"{label} R-Weighted R̄ - Baseline-sum R̄ |"))
+    assert "equal (no figure)" in row and "**contradicted**" not in row, row
