@@ -63,6 +63,7 @@ bench: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[bench]'
 	$(BIN)/python bench/bench_round.py
 	$(BIN)/python bench/bench_server.py
+	$(BIN)/python bench/bench_control.py
 	$(BIN)/python bench/bench_worker.py --learn --seeds 1 2 3 4 5 --budget 90
 
 # Regenerate docs/results/<preset>/ (REPORT.md and its figures) from every experiment folder

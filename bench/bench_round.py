@@ -22,7 +22,9 @@ precomputed, float32, P parameters, k workers):
   ``client.exchange(v, grad, ...)`` when the client has it, else ``push`` then
   ``pull(v + 1)``. When the client's constructor accepts ``shm`` (same-host shared
   memory), two variants are measured, "tcp" (``shm=False``) and "shm"
-  (``shm=True``); with an older client, one variant "default". ``--session
+  (``shm=True``), and when it accepts ``local_session`` a third, "shm-grpc"
+  (``shm=True, local_session=False``: the session on the gRPC stream instead of
+  the server's local socket); with an older client, one variant "default". ``--session
   on|off`` passes ``session=`` too when the constructor accepts it (default:
   the client's own default), ``--client-kwargs JSON`` any other keyword. A
   client that accepts them gets ``recycle=True`` and ``zero_copy=True`` unless
@@ -473,7 +475,10 @@ def client_variants(session: str, extra: dict) -> list[tuple[str, dict]]:
     if session != "default" and "session" in params:
         base["session"] = session == "on"
     if "shm" in params:
-        return [("tcp", {**base, "shm": False}), ("shm", {**base, "shm": True})]
+        out = [("tcp", {**base, "shm": False}), ("shm", {**base, "shm": True})]
+        if "local_session" in params:  # shm with the session on the gRPC stream instead of the local socket
+            out.append(("shm-grpc", {**base, "shm": True, "local_session": False}))
+        return out
     return [("default", base)]
 
 

@@ -315,13 +315,14 @@ def run_throughput(sizes: list[int], reps: int) -> None:
 
 # ------------------------------------------------------------------ barrier
 def barrier_overhead(workers: int = 8, rounds: int = 200, params: int = 9_000,
-                     exchange: bool = False) -> tuple[float, float]:
+                     exchange: bool = False, shm: bool = False) -> tuple[float, float]:
     """(median, p99) ms from the last worker's push start until all workers hold the next version;
-    client threads in this process, each with its own connection."""
+    client threads in this process, each with its own connection (shm: the same-host path, with
+    the server's local-session socket)."""
     init = {"w": np.zeros(params, np.float32)}
     server = Server(workers=workers, aggregator="l-weighted", optimizer="adam")
     try:
-        cs = joined(server, "b", workers, init)
+        cs = joined(server, "b", workers, init, shm)
         for c in cs:
             c.pull(0)
         grads = [{"w": np.full(params, i + 1.0, np.float32)} for i in range(workers)]
@@ -364,12 +365,12 @@ def barrier_overhead(workers: int = 8, rounds: int = 200, params: int = 9_000,
 
 
 def _barrier_proc(address: str, name: str, rounds: int, params: int, value: float, exchange: bool,
-                  overrides: dict, ready, out) -> None:
+                  shm: bool, overrides: dict, ready, out) -> None:
     """One worker process: push and pull (or exchange), recording (push start, weights held) per round."""
     apply_options(overrides)
     init = {"w": np.zeros(params, np.float32)}
     grad = {"w": np.full(params, value, np.float32)}
-    c = client(address, name)
+    c = client(address, name, shm)
     c.join(init)
     ready.wait()
     c.pull(0)
@@ -386,7 +387,7 @@ def _barrier_proc(address: str, name: str, rounds: int, params: int, value: floa
 
 
 def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int = 9_000,
-                               exchange: bool = False) -> tuple[float, float]:
+                               exchange: bool = False, shm: bool = False) -> tuple[float, float]:
     """Like barrier_overhead, with each worker in its own process (as in a real cluster):
     per round, max(weights held) - max(push start)."""
     import multiprocessing as mp
@@ -396,7 +397,7 @@ def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int 
     try:
         ready, out = ctx.Event(), ctx.Queue()
         procs = [ctx.Process(target=_barrier_proc, args=(server.address, f"p{i}", rounds, params, i + 1.0,
-                                                         exchange, OVERRIDES, ready, out))
+                                                         exchange, shm, OVERRIDES, ready, out))
                  for i in range(workers)]
         for p in procs:
             p.start()
@@ -412,16 +413,18 @@ def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int 
 
 
 def run_barrier(rounds: int) -> None:
-    print("\n== barrier overhead, 8 workers, 9k parameters over TCP"
-          " (last push starts -> all 8 hold the new weights), ms")
-    print(f"  {'':34} {'push + pull':>20} {'exchange':>20}")
-    print(f"  {'':34} {'median':>9} {'p99':>10} {'median':>9} {'p99':>10}")
+    print("\n== barrier overhead, 8 workers, 9k parameters, over TCP and over the same-host path"
+          " (shared memory and the local-session socket; last push starts -> all 8 hold the new weights), ms")
+    print(f"  {'':40} {'push + pull':>20} {'exchange':>20}")
+    print(f"  {'':40} {'median':>9} {'p99':>10} {'median':>9} {'p99':>10}")
     rows = [("8 client threads in one process", barrier_overhead),
             ("8 worker processes", barrier_overhead_processes)]
     for label, fn in rows:
-        med, p99 = fn(rounds=rounds)
-        emed, ep99 = fn(rounds=rounds, exchange=True)
-        print(f"  {label:34} {med:>9.2f} {p99:>10.2f} {emed:>9.2f} {ep99:>10.2f}", flush=True)
+        for shm in (False, True):
+            med, p99 = fn(rounds=rounds, shm=shm)
+            emed, ep99 = fn(rounds=rounds, exchange=True, shm=shm)
+            name = f"{label}, {'same host' if shm else 'tcp'}"
+            print(f"  {name:40} {med:>9.2f} {p99:>10.2f} {emed:>9.2f} {ep99:>10.2f}", flush=True)
 
 
 # ------------------------------------------------------------------ memory

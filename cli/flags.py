@@ -300,6 +300,9 @@ BARRIER = Group("barrier and aggregation", (
     Flag("--header-timeout", 30.0, "seconds a push stream may take to send its header", type=positive_float),
     Flag("--shm", True, "offer same-host shared memory to workers whose Join probe finds this server's "
                         "/dev/shm (falls back to the byte stream by itself)"),
+    Flag("--local-session", True, "with --shm: also serve the Session protocol on a Unix socket in /dev/shm "
+                                  "for same-host workers (a round's control messages skip gRPC; a worker "
+                                  "that cannot connect uses the Session call)"),
     Flag("--staging-mb", 64.0, "memory for pushes streaming in at once (at least two of them); the rest wait "
                                "in HTTP/2 flow control", type=positive_float),
     Flag("--clip-norm", None, "scale each push down to this L2 norm (over its parameter tensors) before it is "

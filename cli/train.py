@@ -184,7 +184,8 @@ class Run:
         (self.dir / "settings.json").write_text(json.dumps(settings, indent=2, sort_keys=True))
         cfg = ServerConfig(settings_from(a), host="127.0.0.1", port=a.port, metrics_port=a.metrics_port,
                            checkpoint_dir=str(self.dir / "checkpoints"), checkpoint_interval=a.checkpoint_interval,
-                           round_log=str(self.dir / "rounds.jsonl"), tensorboard=self.tensorboard)
+                           round_log=str(self.dir / "rounds.jsonl"), tensorboard=self.tensorboard,
+                           local_session=a.local_session)
         try:
             server = ServerHandle(cfg).start()
         except OSError as e:  # the port is taken, the run folder is not writable, ...

@@ -25,6 +25,7 @@ from rlps.channel import SERVER_OPTIONS
 from rlps.server import checkpoint
 from rlps.server.core import ParameterServerCore, RoundRecord, Settings
 from rlps.server.interceptor import ServerInterceptor
+from rlps.server.local_session import LocalSessions
 from rlps.server.metrics import CallMetrics, ServerMetrics
 from rlps.server.model import warm_up
 from rlps.server.servicer import ParameterServerServicer, add_to_server
@@ -49,6 +50,8 @@ class ServerConfig:
     tls_key: str | None = None
     tls_client_ca: str | None = None
     token: str | None = None
+    #: With shared memory: serve the Session protocol on a Unix socket too (server/local_session.py).
+    local_session: bool = True
 
 
 class RoundLog:
@@ -103,6 +106,7 @@ class ParameterServer:
         self.port = cfg.port
         self.metrics_port = None
         self._metrics_http = None
+        self.local_sessions: LocalSessions | None = None
 
     async def start(self) -> None:
         # torch imports its compiler stack when the first optimizer is built (seconds): do it
@@ -110,7 +114,8 @@ class ParameterServer:
         await asyncio.to_thread(warm_up, self.cfg.settings.optimizer)
         calls = CallMetrics(self.metrics)
         server = grpc.aio.server(options=SERVER_OPTIONS, interceptors=[ServerInterceptor(calls, self.cfg.token)])
-        add_to_server(ParameterServerServicer(self.core, calls), server)
+        servicer = ParameterServerServicer(self.core, calls)
+        add_to_server(servicer, server)
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         reflection.enable_server_reflection(
@@ -121,6 +126,9 @@ class ParameterServer:
         if self.port == 0:
             raise OSError(f"could not bind {address}")
         await server.start()
+        if self.core.shm and self.cfg.local_session:
+            self.local_sessions = LocalSessions(servicer, calls, self.cfg.token)
+            servicer.local_socket = await self.local_sessions.start()
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         if self.cfg.metrics_port:
@@ -136,6 +144,8 @@ class ParameterServer:
             return
         await self.health.enter_graceful_shutdown()
         await self.server.stop(grace)
+        if self.local_sessions is not None:
+            await self.local_sessions.stop()
         await self.core.drain()
         if self.checkpointer and self.core.model.initialized:
             await asyncio.to_thread(self.checkpointer.save_now, self.core)

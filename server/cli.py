@@ -36,7 +36,8 @@ def config_from(args: argparse.Namespace) -> ServerConfig:
         settings=settings_from(args), host=args.host, port=args.port, metrics_port=args.metrics_port,
         checkpoint_dir=args.checkpoint_dir, checkpoint_interval=args.checkpoint_interval, resume=args.resume,
         round_log=args.round_log, tensorboard=args.tensorboard or None, tls_cert=args.tls_cert,
-        tls_key=args.tls_key, tls_client_ca=args.tls_client_ca, token=args.token)
+        tls_key=args.tls_key, tls_client_ca=args.tls_client_ca, token=args.token,
+        local_session=args.local_session)
 
 
 def check_readable(**files: str | None) -> None:

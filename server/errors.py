@@ -58,3 +58,10 @@ class Unauthenticated(Refused):
     """Missing or wrong bearer token."""
 
     reason = "unauthenticated"
+
+
+class MessageTooLarge(Refused):
+    """A message longer than the server's limit (the local session's frames; gRPC itself
+    refuses its oversized messages before rlps sees them)."""
+
+    reason = "message_too_large"

@@ -21,6 +21,18 @@ from rlps.server.metrics import CallMetrics
 from rlps.server.servicer import SERVICE_PREFIX, status_of
 
 
+def check_token(expected: bytes | None, got: str | None) -> errors.Refused | None:
+    """The refusal of a call whose `authorization` value `got` is missing or wrong (None: let it in).
+    Shared by the gRPC calls and the local-session socket."""
+    if expected is None:
+        return None
+    if got is None:
+        return errors.Unauthenticated("missing bearer token (metadata 'authorization: Bearer <token>')")
+    if not hmac.compare_digest(got.encode(), expected):
+        return errors.Unauthenticated("wrong bearer token")
+    return None
+
+
 class ServerInterceptor(grpc.aio.ServerInterceptor):
     def __init__(self, calls: CallMetrics, token: str | None = None):
         self.calls = calls
@@ -50,14 +62,7 @@ class ServerInterceptor(grpc.aio.ServerInterceptor):
                     response_serializer=handler.response_serializer)
 
     def _authorize(self, metadata) -> errors.Refused | None:
-        if self._expected is None:
-            return None
-        got = dict(metadata or ()).get("authorization")
-        if got is None:
-            return errors.Unauthenticated("missing bearer token (metadata 'authorization: Bearer <token>')")
-        if not hmac.compare_digest(got.encode(), self._expected):
-            return errors.Unauthenticated("wrong bearer token")
-        return None
+        return check_token(self._expected, dict(metadata or ()).get("authorization"))
 
     @asynccontextmanager
     async def _observed(self, method: str, context: grpc.aio.ServicerContext,

@@ -40,6 +40,7 @@ STATUS: dict[type[errors.Refused], grpc.StatusCode] = {
     errors.StreamCut: grpc.StatusCode.CANCELLED,
     errors.HeaderTimeout: grpc.StatusCode.DEADLINE_EXCEEDED,
     errors.Unauthenticated: grpc.StatusCode.UNAUTHENTICATED,
+    errors.MessageTooLarge: grpc.StatusCode.RESOURCE_EXHAUSTED,
 }
 
 
@@ -64,6 +65,11 @@ def _tolerant(decode):
             return Undecodable(f"{type(e).__name__}: {e}")
 
     return parse
+
+
+def session_decoder():
+    """The Session stream's request deserializer (fast chunk codec, tolerant of bad bytes)."""
+    return _tolerant(chunk_decoder(pb.SessionRequest))
 
 
 def _decoded(msg):
@@ -117,6 +123,8 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         #: Counts the pushes and pulls inside Session streams (the interceptor counts whole calls).
         self.calls = calls or CallMetrics(core.metrics)
         self.chunk_bytes = chunk_bytes
+        #: The local-session socket offered to same-host workers (server/local_session.py); "" none.
+        self.local_socket = ""
         # Every streaming pull keeps a chunk or two queued in gRPC until the worker's
         # window takes them: 256 pulls at once would hold the model several times over.
         # A few at a time keep memory flat in k and still fill the link.
@@ -127,7 +135,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         request = _decoded(request)
         joined = self.core.join(request.name, request.tensors,
                                 request.shm_probe if request.HasField("shm_probe") else None, request.shm_token)
-        return joined_proto(joined, self.core)
+        resp = joined_proto(joined, self.core)
+        if resp.shm and self.local_socket:
+            resp.session_socket = self.local_socket
+        return resp
 
     async def Leave(self, request: pb.LeaveRequest, context) -> pb.LeaveResponse:
         request = _decoded(request)
@@ -246,7 +257,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 if isinstance(msg, Undecodable):  # refused like an unknown kind: the session goes on
                     e = errors.InvalidUpdate(f"malformed message: {msg.error}", "malformed")
                     self.calls.reject(e.reason)
-                    yield _session_error(e)
+                    yield session_error(e)
                     continue
                 kind = msg.WhichOneof("payload") if chunk_data(msg) is None else "data"
                 if kind == "push":
@@ -273,7 +284,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 else:
                     e = errors.InvalidUpdate("a session message must be push, pull or exchange", "invalid")
                     self.calls.reject(e.reason)
-                    yield _session_error(e)
+                    yield session_error(e)
         finally:
             self.metrics.sessions_open.dec()
 
@@ -302,7 +313,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         except errors.Refused as e:
             code = status_of(e)
             self.calls.reject(e.reason)
-            answer = _session_error(e)
+            answer = session_error(e)
         except asyncio.CancelledError:
             code = grpc.StatusCode.CANCELLED
             self.calls.reject(errors.StreamCut.reason)  # the client went away mid-push
@@ -321,7 +332,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             except errors.Refused as e:
                 code = status_of(e)
                 self.calls.reject(e.reason)
-                yield _session_error(e)
+                yield session_error(e)
                 return
             async for item in self._weights(released, request, wrap or _weights_message, key):
                 yield item
@@ -341,7 +352,7 @@ def _exchanged(ack: pb.PushResponse, header: pb.PullHeader) -> pb.SessionRespons
     return pb.SessionResponse(exchanged=pb.Exchanged(ack=ack, weights=header))
 
 
-def _session_error(e: errors.Refused) -> pb.SessionResponse:
+def session_error(e: errors.Refused) -> pb.SessionResponse:
     return pb.SessionResponse(error=pb.SessionError(code=status_of(e).value[0], message=str(e), reason=e.reason))
 
 
@@ -376,6 +387,6 @@ def handlers(servicer: ParameterServerServicer) -> dict[str, grpc.RpcMethodHandl
             servicer.PullWeights, request_deserializer=_tolerant(pb.PullRequest.FromString),
             response_serializer=encode_chunk),
         "Session": grpc.stream_stream_rpc_method_handler(
-            servicer.Session, request_deserializer=_tolerant(chunk_decoder(pb.SessionRequest)),
+            servicer.Session, request_deserializer=session_decoder(),
             response_serializer=encode_chunk),
     }

@@ -9,8 +9,9 @@ The addresses exist only inside those namespaces; the host cannot reach them
 and no traffic leaves them. The test trains a few rounds, takes worker 1's link
 down mid-round (the round closes at the barrier timeout with worker 2 alone),
 brings it back (worker 1 pushes again), and reads everything from the server's
-round log (a file: the namespaces share the file system). The namespaces and
-the processes are removed whatever happens.
+round log (a file: the namespaces share the file system). Shared memory is off
+(RLPS_SHM=0) as between machines. The namespaces and the processes are removed
+whatever happens.
 """
 
 from __future__ import annotations
@@ -61,6 +62,10 @@ class Net:
 
     def start(self, name: str, ns: str, *argv: str) -> subprocess.Popen:
         env = {k: v for k, v in os.environ.items() if not k.startswith("RLPS_")}
+        # The namespaces share the host's /dev/shm, which separate machines would not: with shared
+        # memory the workers would also get the server's local-session socket and reach it
+        # through the file system, past the links this test cuts. Off, every byte crosses a veth.
+        env["RLPS_SHM"] = "0"
         log = self.tmp / f"{name}.log"
         cmd = ["ip", "netns", "exec", ns, *argv]
         print("start " + " ".join(cmd))

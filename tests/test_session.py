@@ -20,6 +20,7 @@ import pytest
 
 from rlps import ParameterServerClient, shm
 from rlps.client import RlpsClientError, StalePushError
+from rlps.session import LocalSession
 from rlps.server.app import ParameterServer, ServerConfig
 from rlps.server.core import Settings
 from rlps.server.interceptor import ServerInterceptor
@@ -251,7 +252,9 @@ def test_shared_memory_is_not_used_across_ipc_namespaces(tmp_path):
         c.propose_initial(init)
         w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
         np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 1.0)
-        assert not os.listdir(tmp_path) or all(n.startswith("rlps-srv-") for n in os.listdir(tmp_path))
+        # only the server's own files (its slots and local-session socket) are in its folder
+        assert all(n.startswith(("rlps-srv-", "rlps-sock-")) for n in os.listdir(tmp_path)), os.listdir(tmp_path)
+        assert c._session_socket == "" and not isinstance(c._session, LocalSession)
         c.close()
     finally:
         proc.terminate()

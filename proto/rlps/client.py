@@ -24,7 +24,7 @@ import numpy as np
 from rlps import shm
 from rlps.channel import CLIENT_OPTIONS
 from rlps.parallel import copy_bytes
-from rlps.session import Session, SessionRefused, Watchdog
+from rlps.session import LocalSession, Session, SessionRefused, Watchdog
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, INLINE_LIMIT, ROLE_NAMES, Spec, chunk_data,
@@ -34,6 +34,11 @@ log = logging.getLogger("rlps.client")
 T = TypeVar("T")
 _KIND_NAMES = {pb.GRADIENT: "gradient", pb.PARAMETERS: "parameters", pb.INITIAL: "initial"}
 _KINDS = {v: k for k, v in _KIND_NAMES.items()}
+
+
+def _env_on(name: str) -> bool:
+    """An on/off environment switch, on unless set to 0, false or off."""
+    return os.environ.get(name, "1").lower() not in ("0", "false", "off")
 
 
 class RlpsClientError(Exception):
@@ -140,13 +145,16 @@ class ParameterServerClient:
                  root_certificates: bytes | None = None, private_key: bytes | None = None,
                  certificate_chain: bytes | None = None, timeout: float = 30.0, push_timeout: float = 600.0,
                  pull_timeout: float = 600.0, retries: int = 8, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 session: bool = True, shm: bool = True, recycle: bool = False, zero_copy: bool = False):
+                 session: bool = True, shm: bool = True, recycle: bool = False, zero_copy: bool = False,
+                 local_session: bool = True):
         self.target = target
         self.zero_copy = zero_copy
         self.use_session = session
-        self.use_shm = shm and os.environ.get("RLPS_SHM", "1") not in ("0", "false", "off")
+        self.use_shm = shm and _env_on("RLPS_SHM")
+        self.use_local_session = local_session and _env_on("RLPS_LOCAL_SESSION")
+        self._session_socket = ""  # the server's local-session socket, when its Join offered one
         self.recycle = recycle
-        self._session: Session | None = None
+        self._session: Session | LocalSession | None = None
         self._session_lock = threading.Lock()  # one operation at a time on the session
         # One push at a time owns the shared-memory push segment, until it is answered.
         self._segment_lock = threading.Lock()
@@ -163,6 +171,7 @@ class ParameterServerClient:
         self.name = name or f"client-{uuid.uuid4().hex[:12]}"
         token = token if token is not None else os.environ.get("RLPS_TOKEN") or None
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._token = token
         self._tls = (root_certificates, private_key, certificate_chain)
         self.timeout, self.push_timeout, self.pull_timeout = timeout, push_timeout, pull_timeout
         self.retries = retries
@@ -236,15 +245,28 @@ class ParameterServerClient:
             self._session.close()
             self._session = None
 
-    def _open_session(self) -> Session | None:
-        """The open session, opening one if needed; None when sessions are off or unsupported."""
+    def _open_session(self) -> Session | LocalSession | None:
+        """The open session, opening one if needed; None when sessions are off or unsupported.
+        On the server's host the local socket is tried first, then the Session call."""
         if not self.use_session:
             return None
         if self._session is None or self._session.closed:
-            if self._watchdog is None:
-                self._watchdog = Watchdog()
-            self._session = Session(self._channel, self._metadata, self._watchdog)
+            self._session = self._local_session()
+            if self._session is None:
+                if self._watchdog is None:
+                    self._watchdog = Watchdog()
+                self._session = Session(self._channel, self._metadata, self._watchdog)
         return self._session
+
+    def _local_session(self) -> LocalSession | None:
+        if not (self.use_local_session and self._shm_ok and self._session_socket):
+            return None
+        try:
+            return LocalSession(self._session_socket, self._token, self.timeout)
+        except OSError as e:  # another mount namespace, a server gone: the Session call serves
+            log.info("local session %s unavailable (%s): using the Session call", self._session_socket, e)
+            self._session_socket = ""  # until a Join offers one again
+            return None
 
     def _session_or(self, op: Callable[[Session], T], deadline: float, plain: Callable[[], T]) -> T:
         """Run `op` on the session if this thread can have it, else `plain()` (the unary calls).
@@ -363,6 +385,13 @@ class ParameterServerClient:
         self.worker_id = resp.worker_id
         self.name = self.name or resp.worker_id
         self._shm_ok = resp.shm
+        self._session_socket = resp.session_socket if resp.shm else ""
+        if (self.use_local_session and self._session_socket and isinstance(self._session, Session)
+                and self._session_lock.acquire(blocking=False)):
+            try:  # e.g. after a server restart: move from the Session call back to the (new) local socket
+                self._drop_session()
+            finally:
+                self._session_lock.release()
         self.info = JoinInfo(
             resp.worker_id, resp.worker_index, Settings.from_proto(resp.settings),
             [(t.name, DTYPE_NAMES[t.dtype], tuple(t.shape), ROLE_NAMES[t.role]) for t in resp.tensors],

@@ -5,11 +5,18 @@ gRPC's sender thread drains, answers are read in order. Each operation waits
 for its answers under its own deadline: a watchdog thread cancels the call when
 a deadline passes, so a wait at the barrier cannot hang forever, and the
 client then opens a new session (pushes are idempotent).
+
+LocalSession is the same protocol on the server's local Unix socket
+(JoinResponse.session_socket, same host only): the calling thread writes and
+reads the socket itself under the operation's deadline, with no gRPC threads
+and hand-offs between them, which is most of a small round's latency.
 """
 
 from __future__ import annotations
 
 import queue
+import socket
+import struct
 import threading
 import time
 from typing import Any
@@ -42,30 +49,36 @@ class SessionRefused(grpc.RpcError):
         return (("rlps-reason", self._reason),) if self._reason else ()
 
 
-class _Expired(grpc.RpcError):
-    """An operation's deadline passed (the watchdog cancelled the stream)."""
+class _Failed(grpc.RpcError):
+    """A session that ended on the client's side, shaped like a failed call."""
+
+    def __init__(self, code: grpc.StatusCode, details: str):
+        super().__init__(details)
+        self._code, self._details = code, details
 
     def code(self) -> grpc.StatusCode:
-        return grpc.StatusCode.DEADLINE_EXCEEDED
+        return self._code
 
     def details(self) -> str:
-        return "deadline exceeded while waiting on the session"
+        return self._details
 
     def trailing_metadata(self):
         return ()
 
 
-class _Ended(grpc.RpcError):
-    """The server closed the stream between answers (e.g. while shutting down)."""
+def _expired() -> _Failed:
+    """An operation's deadline passed (the watchdog cancelled the stream, or the socket timed out)."""
+    return _Failed(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline exceeded while waiting on the session")
 
-    def code(self) -> grpc.StatusCode:
-        return grpc.StatusCode.UNAVAILABLE
 
-    def details(self) -> str:
-        return "the session stream ended"
+def _ended() -> _Failed:
+    """The server closed the session between answers (e.g. while shutting down)."""
+    return _Failed(grpc.StatusCode.UNAVAILABLE, "the session stream ended")
 
-    def trailing_metadata(self):
-        return ()
+
+def _cancelled() -> _Failed:
+    """The client cancelled the session (ParameterServerClient.cancel)."""
+    return _Failed(grpc.StatusCode.CANCELLED, "the session was cancelled")
 
 
 class Watchdog:
@@ -137,11 +150,11 @@ class Session:
             return next(self._call)
         except StopIteration:
             self.close()
-            raise (_Expired() if self._watchdog.fired else _Ended()) from None
+            raise (_expired() if self._watchdog.fired else _ended()) from None
         except grpc.RpcError as e:
             self.close()
             if self._watchdog.fired and e.code() == grpc.StatusCode.CANCELLED:
-                raise _Expired() from None
+                raise _expired() from None
             raise
 
     def cancel(self) -> None:
@@ -152,3 +165,98 @@ class Session:
             self.closed = True
             self._q.put(_END)
             self._call.cancel()
+
+
+#: A local-session frame's length prefix (the .proto: JoinResponse.session_socket).
+FRAME = struct.Struct("<I")
+
+
+def frame(data: bytes) -> bytes:
+    return FRAME.pack(len(data)) + data
+
+
+class LocalSession:
+    """One session on the server's local Unix socket, with the interface of Session."""
+
+    def __init__(self, path: str, token: str | None, connect_timeout: float):
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            self._sock.settimeout(connect_timeout)
+            self._sock.connect(path)
+            self._sock.sendall(frame((token or "").encode()))
+        except OSError:
+            self._sock.close()
+            raise
+        self._decode = chunk_decoder(pb.SessionResponse)
+        self._deadline: float | None = None
+        self._cancelled = False
+        self.closed = False
+
+    def arm(self, seconds: float) -> None:
+        self._deadline = time.monotonic() + seconds
+
+    def disarm(self) -> None:
+        self._deadline = None
+
+    def _timeout(self) -> float | None:
+        if self._deadline is None:
+            return None
+        left = self._deadline - time.monotonic()
+        if left <= 0:
+            self.close()
+            raise _expired()
+        return left
+
+    def _broken(self) -> grpc.RpcError:
+        self.close()
+        return _cancelled() if self._cancelled else _ended()
+
+    def send(self, *messages) -> None:
+        data = b"".join(frame(encode_chunk(m)) for m in messages)
+        try:
+            self._sock.settimeout(self._timeout())
+            self._sock.sendall(data)
+        except socket.timeout:
+            self.close()
+            raise _expired() from None
+        except OSError:
+            raise self._broken() from None
+
+    def _read(self, n: int) -> bytearray:
+        buf = bytearray(n)
+        view, got = memoryview(buf), 0
+        while got < n:
+            try:
+                self._sock.settimeout(self._timeout())
+                k = self._sock.recv_into(view[got:])
+            except socket.timeout:
+                self.close()
+                raise _expired() from None
+            except OSError:
+                raise self._broken() from None
+            if k == 0:
+                raise self._broken()
+            got += k
+        return buf
+
+    def recv(self):
+        """The next answer: a SessionResponse, or a memoryview for a data message."""
+        n, = FRAME.unpack(self._read(FRAME.size))
+        return self._decode(self._read(n))
+
+    def cancel(self) -> None:
+        """From any thread: a blocked recv returns at once (CANCELLED)."""
+        self._cancelled = True
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)  # wakes a thread blocked in recv (close alone does not)
+            except OSError:
+                pass
+            self._sock.close()

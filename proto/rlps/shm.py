@@ -6,6 +6,7 @@ protobuf framing, HTTP/2, the kernel's socket buffers and back. A segment that
 both processes map moves a model with one memcpy on each side; gRPC then only
 carries the control message and a ShmRef (the .proto documents the contract).
 
+The server's local-session socket (rlps/local_session.py) lives there too, named alike.
 Segments are plain files in the POSIX shared-memory folder, created 0600 so
 only the same user can map them, named ``rlps-<role>-<host>-<pid>-<random>``:
 the host and pid let a later process on the same host remove what a killed
@@ -44,7 +45,13 @@ def _host() -> str:
     return re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname())[:40] or "host"
 
 
-def _path(name: str) -> str:
+def new_name(role: str) -> str:
+    """A fresh ``rlps-<role>-<host>-<pid>-<random>`` name: what :func:`sweep` can clean up."""
+    return f"{PREFIX}{role}-{_host()}-{os.getpid()}-{secrets.token_hex(6)}"
+
+
+def path_of(name: str) -> str:
+    """The path of an rlps name in the shared-memory folder (ShmError for anything else)."""
     if not _NAME.match(name):
         raise ShmError(f"not an rlps shared-memory segment name: {name!r}")
     return os.path.join(SHM_DIR, name)
@@ -60,9 +67,9 @@ class Segment:
 
     @classmethod
     def create(cls, role: str, size: int) -> "Segment":
-        name = f"{PREFIX}{role}-{_host()}-{os.getpid()}-{secrets.token_hex(6)}"
+        name = new_name(role)
         try:
-            fd = os.open(_path(name), os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+            fd = os.open(path_of(name), os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
         except OSError as e:
             raise ShmError(f"cannot create {name}: {e}") from None
         try:
@@ -71,7 +78,7 @@ class Segment:
             os.posix_fallocate(fd, 0, max(size, 1))
             mm = mmap.mmap(fd, max(size, 1))
         except OSError as e:
-            os.unlink(_path(name))
+            os.unlink(path_of(name))
             raise ShmError(f"cannot size {name} to {size} bytes: {e}") from None
         finally:
             os.close(fd)
@@ -80,7 +87,7 @@ class Segment:
     @classmethod
     def attach(cls, name: str, writable: bool = False) -> "Segment":
         try:
-            fd = os.open(_path(name), os.O_RDWR if writable else os.O_RDONLY)
+            fd = os.open(path_of(name), os.O_RDWR if writable else os.O_RDONLY)
         except OSError as e:
             raise ShmError(f"cannot open shared-memory segment {name}: {e.strerror}") from None
         try:
@@ -115,7 +122,7 @@ class Segment:
             pass
         if unlink if unlink is not None else self.owner:
             try:
-                os.unlink(_path(self.name))
+                os.unlink(path_of(self.name))
             except FileNotFoundError:
                 pass
 

@@ -1,0 +1,296 @@
+"""The local session: the Session protocol on the server's Unix socket for same-host workers.
+
+A real server (in this process, on its own loop) and real clients. Checked: same-host
+clients take the socket and end with the weights the Session call gives, bit for bit;
+a client that cannot reach the socket uses the Session call; refusals on the socket (a
+wrong token, a frame longer than the limit, bytes that do not parse) are answered with
+a SessionError and change nothing; a wait at the barrier ends at its deadline and on
+cancel(); a worker that closes its socket mid-wait is cancelled like a gRPC call.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+
+import grpc
+import numpy as np
+import pytest
+from conftest import model
+
+from rlps import ParameterServerClient, shm
+from rlps.channel import MAX_MESSAGE_BYTES
+from rlps.client import RlpsClientError
+from rlps.server.app import ServerConfig, ServerHandle
+from rlps.server.core import Settings
+from rlps.session import FRAME, LocalSession, Session, frame
+from rlps.v1 import parameter_server_pb2 as pb
+
+pytestmark = pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+
+
+def server(workers: int = 2, token: str | None = None, **kw) -> ServerHandle:
+    return ServerHandle(ServerConfig(Settings(barrier_size=workers, aggregator="sum", optimizer="sgd", lr=0.5,
+                                              seed=0, **kw), host="127.0.0.1", port=0, token=token))
+
+
+def gradient(worker: int, rnd: int, like: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1000 * worker + rnd)
+    return {k: rng.standard_normal(v.shape).astype(v.dtype) for k, v in like.items()}
+
+
+def train(address: str, rounds: int, local: bool) -> tuple[list[type], dict[str, np.ndarray]]:
+    """Two clients in threads exchange `rounds` rounds of seeded gradients; (session types, weights)."""
+    init = model()
+    clients = [ParameterServerClient(address, name=f"w{i}", timeout=10, local_session=local) for i in range(2)]
+    for c in clients:
+        c.join(init)
+    clients[0].propose_initial(init)
+    out: dict[int, object] = {}
+
+    def loop(i: int) -> None:
+        w = clients[i].pull(0)
+        for r in range(rounds):
+            w = clients[i].exchange(w.version, gradient(i, r, init), loss=1.0 + i)
+        out[i] = w
+
+    threads = [threading.Thread(target=loop, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    kinds = [type(c._session) for c in clients]
+    weights = {k: np.array(v) for k, v in out[0].tensors.items()}
+    for c in clients:
+        c.close()
+    return kinds, weights
+
+
+def read_frame(sock: socket.socket) -> bytes:
+    def exactly(n: int) -> bytes:
+        buf = b""
+        while len(buf) < n:
+            chunk = sock.recv(n - len(buf))
+            if not chunk:
+                raise EOFError(f"closed after {len(buf)} of {n} bytes")
+            buf += chunk
+        return buf
+
+    n, = FRAME.unpack(exactly(FRAME.size))
+    return exactly(n)
+
+
+def raw(path: str, token: str = "") -> socket.socket:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(10)
+    s.connect(path)
+    s.sendall(frame(token.encode()))
+    return s
+
+
+def one(h: ServerHandle, **kw) -> tuple[dict[str, np.ndarray], ParameterServerClient]:
+    """The initial weights and a joined client of server h that proposed them."""
+    init = model()
+    c = ParameterServerClient(h.address, name="w", timeout=10, **kw)
+    c.join(init)
+    c.propose_initial(init)
+    return init, c
+
+
+def pair(h: ServerHandle) -> tuple[dict[str, np.ndarray], ParameterServerClient, ParameterServerClient]:
+    """The initial weights and two joined clients a and b of server h; a proposed the weights."""
+    init = model()
+    a, b = (ParameterServerClient(h.address, name=n, timeout=10) for n in "ab")
+    for c in (a, b):
+        c.join(init)
+    a.propose_initial(init)
+    return init, a, b
+
+
+def sample(h: ServerHandle, name: str, labels: dict[str, str] | None = None) -> float:
+    return h.call(lambda: h.core.metrics.registry.get_sample_value(name, labels or {})) or 0.0
+
+
+def closed(sock: socket.socket) -> bool:
+    return sock.recv(1) == b""
+
+
+def test_same_host_clients_take_the_local_socket_and_end_with_the_session_calls_weights():
+    with server() as a, server() as b:
+        kinds_local, w_local = train(a.address, 12, local=True)
+        kinds_grpc, w_grpc = train(b.address, 12, local=False)
+        assert kinds_local == [LocalSession, LocalSession]
+        assert kinds_grpc == [Session, Session]
+        assert a.core.model.version == b.core.model.version == 12
+    assert w_local.keys() == w_grpc.keys()
+    for k in w_local:
+        np.testing.assert_array_equal(w_local[k], w_grpc[k])
+
+
+def test_a_client_that_cannot_reach_the_socket_uses_the_session_call():
+    with server(workers=1) as h:
+        init = model()
+        c = ParameterServerClient(h.address, name="w", timeout=10)
+        c.join(init)
+        path = c._session_socket
+        assert path and os.path.exists(path)
+        os.unlink(path)  # as if the worker saw another mount namespace's /dev/shm
+        c.propose_initial(init)
+        w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
+        np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 0.5)
+        assert isinstance(c._session, Session) and c._session_socket == ""
+        c.close()
+
+
+def test_the_local_socket_refuses_a_wrong_token_and_lets_the_right_one_in():
+    with server(workers=1, token="s3cret") as h:
+        init, c = one(h, token="s3cret")
+        s = raw(c._session_socket, "wrong")
+        err = pb.SessionResponse.FromString(read_frame(s)).error
+        assert err.code == grpc.StatusCode.UNAUTHENTICATED.value[0] and err.reason == "unauthenticated"
+        assert closed(s)
+        s.close()
+        s = raw(c._session_socket)  # no token at all
+        assert pb.SessionResponse.FromString(read_frame(s)).error.reason == "unauthenticated"
+        s.close()
+        w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
+        assert isinstance(c._session, LocalSession) and w.version == 1
+        c.close()
+
+
+def test_a_frame_longer_than_the_limit_is_refused_and_changes_nothing():
+    with server(workers=1) as h:
+        init, c = one(h)
+        before = {k: np.array(v) for k, v in c.pull(0).tensors.items()}
+        s = raw(c._session_socket)
+        s.sendall(FRAME.pack(MAX_MESSAGE_BYTES + 1))
+        err = pb.SessionResponse.FromString(read_frame(s)).error
+        assert err.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0] and err.reason == "message_too_large"
+        assert closed(s)
+        s.close()
+        after = c.pull(0)
+        assert after.version == 0
+        for k in before:
+            np.testing.assert_array_equal(after.tensors[k], before[k])
+        c.close()
+
+
+def test_bytes_that_do_not_parse_are_answered_and_the_session_goes_on():
+    with server(workers=1) as h:
+        init, c = one(h)
+        s = raw(c._session_socket)
+        s.sendall(frame(b"\x0a\xff\xff\xff"))  # a header field whose length runs past the end
+        err = pb.SessionResponse.FromString(read_frame(s)).error
+        assert err.code == grpc.StatusCode.INVALID_ARGUMENT.value[0] and err.reason == "malformed"
+        s.sendall(frame(pb.SessionRequest(pull=pb.PullRequest(worker_id=c.worker_id)).SerializeToString()))
+        header = pb.SessionResponse.FromString(read_frame(s)).weights
+        assert header.version == 0 and [t.name for t in header.tensors] == sorted(init)
+        s.close()
+        c.close()
+
+
+def test_a_wait_at_the_barrier_ends_at_its_deadline_and_the_retry_completes_the_round():
+    with server(workers=2) as h:
+        init, a, b = pair(h)
+        g = {k: np.ones_like(v) for k, v in init.items()}
+        t0 = time.monotonic()
+        with pytest.raises(RlpsClientError) as e:
+            a.exchange(0, g, timeout=0.5)  # b never pushes: the barrier cannot close
+        assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert time.monotonic() - t0 < 5
+        assert h.core.model.version == 0
+        got = {}
+        t = threading.Thread(target=lambda: got.setdefault("a", a.exchange(0, g)))  # the retry: a duplicate
+        t.start()
+        wb = b.exchange(0, g)
+        t.join(30)
+        assert wb.version == got["a"].version == 1
+        assert got["a"].pushed.duplicate and isinstance(a._session, LocalSession)
+        np.testing.assert_array_equal(wb.tensors["t1"], init["t1"] - 0.5 * 2)  # a counted once
+        for c in (a, b):
+            c.close()
+
+
+def test_cancel_ends_a_wait_on_the_local_socket_and_the_server_goes_on():
+    with server(workers=2) as h:
+        init, a, b = pair(h)
+        g = {k: np.ones_like(v) for k, v in init.items()}
+        err: list[BaseException] = []
+
+        def wait() -> None:
+            try:
+                a.exchange(0, g)
+            except BaseException as e:  # noqa: BLE001 - the test reads it
+                err.append(e)
+
+        t = threading.Thread(target=wait)
+        t.start()
+        deadline = time.monotonic() + 10
+        while h.call(lambda: h.core.status().pushes_in_round) < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)  # wait until a's push is at the barrier (the condition, not the sleep, decides)
+        a.cancel()
+        t.join(10)
+        assert not t.is_alive() and err and isinstance(err[0], RlpsClientError)
+        assert err[0].code == grpc.StatusCode.CANCELLED
+        # a's push was counted before it went away; b's push completes the round
+        assert b.exchange(0, g).version == 1
+        for c in (a, b):
+            c.close()
+
+
+def test_a_worker_that_closes_its_socket_mid_wait_is_cancelled_like_a_grpc_call():
+    with server(workers=2) as h:
+        init, a, b = pair(h)
+        open0 = sample(h, "rlps_sessions_open")  # a's own session, opened by its initial push
+        s = raw(a._session_socket)
+        s.sendall(frame(pb.SessionRequest(pull=pb.PullRequest(worker_id=a.worker_id, min_version=1)).SerializeToString()))
+        deadline = time.monotonic() + 10
+        while sample(h, "rlps_sessions_open") == open0 and time.monotonic() < deadline:
+            time.sleep(0.01)  # until the session runs (the condition, not the sleep, decides)
+        cancelled = {"method": "Session", "code": "CANCELLED"}
+        before = sample(h, "rlps_grpc_requests_total", cancelled)
+        s.close()  # the round cannot close (b has not pushed): only the closed socket can end the wait
+        deadline = time.monotonic() + 10
+        while sample(h, "rlps_grpc_requests_total", cancelled) == before and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sample(h, "rlps_grpc_requests_total", cancelled) == before + 1
+        assert sample(h, "rlps_sessions_open") == open0 and h.core.model.version == 0
+        g = {k: np.ones_like(v) for k, v in init.items()}
+        got = {}
+        t = threading.Thread(target=lambda: got.setdefault("a", a.exchange(0, g)))
+        t.start()
+        assert b.exchange(0, g).version == 1
+        t.join(30)
+        assert got["a"].version == 1
+        for c in (a, b):
+            c.close()
+
+
+def test_after_a_server_restart_the_client_finds_the_new_socket():
+    """The old socket is gone: the client falls back to the Session call, re-joins the new server
+    (which offers its own socket) and moves back to a local session."""
+    init = model()
+    first = server(workers=1).start()
+    port = first.server.port
+    c = ParameterServerClient(first.address, name="w", timeout=10)
+    c.join(init)
+    c.propose_initial(init)
+    c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
+    old = c._session_socket
+    assert isinstance(c._session, LocalSession)
+    first.stop()
+    assert not os.path.exists(old)  # a stopped server removes its socket
+    second = ServerHandle(ServerConfig(first.cfg.settings, host="127.0.0.1", port=port)).start()
+    try:
+        d = ParameterServerClient(second.address, name="d", timeout=10)
+        d.join(init)
+        d.propose_initial(init)
+        w = c.pull(0)  # the old session breaks, the old socket is gone, the server forgot c: re-join
+        assert w.version == 0
+        assert c._session_socket not in ("", old) and isinstance(c._session, LocalSession)
+        for x in (c, d):
+            x.close()
+    finally:
+        second.stop()
