@@ -143,6 +143,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rlps.server import listening_port
+
 # Keep this module's top level light: spawned workers import it again.
 
 SIZES = {"9k": 9_669, "45k": 44_609, "750k": 748_277, "10M": 10_000_000, "100M": 100_000_000}
@@ -438,12 +440,12 @@ class Server:
             ready.set()
 
         threading.Thread(target=drain, daemon=True).start()
-        m = re.search(r"listening on [^\s,]+:(\d+)", first[0]) if ready.wait(ready_timeout) and first else None
-        if m is None or self.proc.poll() is not None:
+        port = listening_port(first[0]) if ready.wait(ready_timeout) and first else None
+        if port is None or self.proc.poll() is not None:
             err = self.stderr_tail()
             self.close()
             raise RuntimeError(f"rlps server did not start: {first[:1]} {err}")
-        self.port = int(m.group(1))
+        self.port = port
         self.address = f"127.0.0.1:{self.port}"
 
     def stderr_tail(self, n: int = 2000) -> str:

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import socket
 import statistics
 import subprocess
@@ -47,6 +46,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from rlps import ParameterServerClient, channel
+from rlps.server import listening_port
 
 MB = 1_000_000
 KiB, MiB = 1024, 1024 * 1024
@@ -104,12 +104,12 @@ class Server:
         else:
             cmd = [sys.executable, "-m", "rlps.cli"] + args
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        line = self.proc.stdout.readline()  # "rlps server listening on 127.0.0.1:PORT"
-        m = re.search(r"listening on [^\s,]+:(\d+)", line)
-        if m is None:
+        line = self.proc.stdout.readline()
+        port = listening_port(line)
+        if port is None:
             self.close()
             raise RuntimeError(f"rlps server did not start (first line {line!r})")
-        self.port = int(m.group(1))
+        self.port = port
         self.address = f"127.0.0.1:{self.port}"
 
     def _status(self, field: str) -> float:

@@ -60,7 +60,6 @@ import contextlib
 import json
 import os
 import random
-import re
 import shutil
 import signal
 import statistics
@@ -71,7 +70,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-LISTENING = re.compile(r"rlps server listening on (\S+):(\d+)")
+from rlps.server import LISTENING
+
 
 
 #: Run first in every child: PR_SET_PDEATHSIG=SIGKILL (kept across execve), then exec the real

@@ -53,6 +53,7 @@ from rlps.client import RlpsClientError
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import CHUNK_LIMIT, Spec, specs_of, split
+from rlps.server import listening_port
 
 C = grpc.StatusCode
 SERVICE = "/rlps.v1.ParameterServer/"
@@ -314,9 +315,7 @@ class SubprocessServer:
         self.log = open(os.path.join(folder, "server.log"), "w+")
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True)
         self.pid = self.proc.pid
-        line = self._first_line(90)
-        # "rlps server listening on 127.0.0.1:PORT, metrics on :MPORT"
-        port = int(line.split("listening on ", 1)[1].split(",")[0].rsplit(":", 1)[1])
+        port = listening_port(self._first_line(90))
         self.address = f"127.0.0.1:{port}"
         self.metrics_url = f"http://127.0.0.1:{mport}/metrics"
 
@@ -325,7 +324,7 @@ class SubprocessServer:
         t = threading.Thread(target=lambda: box.append(self.proc.stdout.readline()), daemon=True)
         t.start()
         t.join(timeout)
-        if not box or "listening on" not in box[0]:
+        if not box or listening_port(box[0]) is None:
             self.stop()
             self.log.seek(0)
             raise RuntimeError(f"rlps server did not start: {box} {self.log.read()[-2000:]}")

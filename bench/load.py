@@ -52,6 +52,8 @@ import tempfile
 import threading
 import time
 
+from rlps.server import listening_port
+
 MiB = 1024 * 1024
 
 
@@ -68,12 +70,12 @@ class Server:
         self.err = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.err, text=True)
         line = self.proc.stdout.readline()
-        m = re.search(r"listening on ([^\s,]+):(\d+)", line)
-        if m is None:
+        port = listening_port(line)
+        if port is None:
             self.stop()
             self.err.seek(0)
             raise RuntimeError(f"rlps server did not start: {line!r} {self.err.read()[-2000:]!r}")
-        self.address = f"127.0.0.1:{m.group(2)}"
+        self.address = f"127.0.0.1:{port}"
         # Keep reading stdout so that the server never blocks on a full pipe.
         threading.Thread(target=lambda: [None for _ in self.proc.stdout], daemon=True).start()
 

@@ -227,6 +227,7 @@ async def serve_forever(cfg: ServerConfig) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
+    # rlps.server.LISTENING parses this line: keep the two together
     print(f"rlps server listening on {cfg.host}:{server.port}"
           + (f", metrics on :{server.metrics_port}" if server.metrics_port else ""), flush=True)
     await stop.wait()
