@@ -166,7 +166,8 @@ def learn_distributed(workers: int, seed: int, lr: float, budget: float, split: 
                     time.sleep(0.25)
                     if not log.exists():
                         continue
-                    recs = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+                    # complete lines only: the server may be writing the last one right now
+                    recs = [json.loads(x) for x in log.read_text().split("\n")[:-1] if x.strip()]
                     rows = [(r["wall"] - start, r["env_steps"], r["reward_mean"]) for r in recs
                             if r["round_env_steps"] > 0]
                     hits = _first_hits(rows)
