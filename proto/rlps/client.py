@@ -139,6 +139,10 @@ class ParameterServerClient:
         next-but-one exchange; anyone else (async mode, a dropped straggler, a reader
         that only pulls) loads them and then checks `Weights.intact()`, pulling again
         when it is False. Weights that stream are copies as usual.
+    local_session: with shared memory, run the session on the server's local Unix socket
+        (JoinResponse.session_socket) instead of the gRPC stream: the same messages, read and
+        written by the calling thread, with no gRPC threads between. Falls back to the
+        Session call by itself. Also off with RLPS_LOCAL_SESSION=0.
     """
 
     def __init__(self, target: str, *, name: str = "", token: str | None = None,
