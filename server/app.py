@@ -125,10 +125,10 @@ class ParameterServer:
         self.port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
         if self.port == 0:
             raise OSError(f"could not bind {address}")
-        await server.start()
-        if self.core.shm and self.cfg.local_session:
+        if self.core.shm and self.cfg.local_session:  # before the first Join can arrive
             self.local_sessions = LocalSessions(servicer, calls, self.cfg.token)
             servicer.local_socket = await self.local_sessions.start()
+        await server.start()
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         if self.cfg.metrics_port:

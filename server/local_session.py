@@ -21,7 +21,6 @@ import asyncio
 import contextlib
 import logging
 import os
-import struct
 import time
 from typing import AsyncIterator
 
@@ -33,13 +32,11 @@ from rlps.server import errors
 from rlps.server.interceptor import check_token
 from rlps.server.metrics import CallMetrics
 from rlps.server.servicer import ParameterServerServicer, session_decoder, session_error, status_of
+from rlps.session import FRAME, frame
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import encode_chunk
 
 log = logging.getLogger(__name__)
-
-FRAME = struct.Struct("<I")
-
 
 class LocalSessions:
     """The server's end: one asyncio Unix-socket server, one Session per connection."""
@@ -51,6 +48,7 @@ class LocalSessions:
         self._decode = session_decoder()
         self._server: asyncio.AbstractServer | None = None
         self._tasks: set[asyncio.Task] = set()
+        self._stopping = False
         self.path = ""
 
     async def start(self) -> str:
@@ -61,18 +59,26 @@ class LocalSessions:
             os.chmod(path, 0o600)  # like the segments: only the same user
         except OSError as e:
             log.info("no local-session socket (%s): same-host workers use the Session call", e)
+            if self._server is not None:
+                self._server.close()
+                self._server = None
+            with contextlib.suppress(OSError):
+                os.unlink(path)
             return ""
         self.path = path
         return path
 
     async def stop(self) -> None:
+        """Close the socket and cancel every session, waiting until each has unwound."""
+        self._stopping = True
         if self._server is not None:
             self._server.close()
-            for t in list(self._tasks):
-                t.cancel()
-            await asyncio.gather(*self._tasks, return_exceptions=True)
             with contextlib.suppress(OSError):
                 os.unlink(self.path)
+            while self._tasks:  # a connection accepted meanwhile adds itself, then sees _stopping
+                for t in list(self._tasks):
+                    t.cancel()
+                await asyncio.gather(*self._tasks, return_exceptions=True)
             self._server = None
 
     async def _read_frame(self, reader: asyncio.StreamReader) -> bytes:
@@ -86,6 +92,8 @@ class LocalSessions:
         self._tasks.add(task)
         t0, code = time.monotonic(), grpc.StatusCode.OK
         try:
+            if self._stopping:
+                raise asyncio.CancelledError
             token = (await self._read_frame(reader)).decode(errors="replace")
             refusal = check_token(self._expected, f"Bearer {token}" if token else None)
             if refusal is not None:
@@ -95,12 +103,19 @@ class LocalSessions:
             code = status_of(e)
             self.calls.reject(e.reason)
             with contextlib.suppress(ConnectionError):
-                writer.write(_frame(encode_chunk(session_error(e))))
+                writer.write(frame(encode_chunk(session_error(e))))
                 await writer.drain()
         except (asyncio.IncompleteReadError, ConnectionError):
             code = grpc.StatusCode.CANCELLED  # the worker went away
         except asyncio.CancelledError:
             code = grpc.StatusCode.CANCELLED
+        except Exception:  # a bug: UNKNOWN, as gRPC ends a handler that raised (not retried by clients)
+            log.exception("local session failed")
+            code = grpc.StatusCode.UNKNOWN
+            with contextlib.suppress(ConnectionError):
+                writer.write(frame(encode_chunk(pb.SessionResponse(error=pb.SessionError(
+                    code=code.value[0], message="internal error in the server's session", reason="internal")))))
+                await writer.drain()
         finally:
             self.calls.count("Session", code, t0)
             writer.close()
@@ -122,10 +137,11 @@ class LocalSessions:
                 yield item
 
         async def answer() -> None:
-            async for item in self.servicer.Session(requests(), None):
-                writer.write(_frame(encode_chunk(item)))
-                if writer.transport.get_write_buffer_size() > self.max_frame:
-                    await writer.drain()  # a worker that stops reading holds at most this much here
+            async with contextlib.aclosing(self.servicer.Session(requests(), None)) as answers:
+                async for item in answers:  # aclosing: the handler's finally runs even when cancelled here
+                    writer.write(frame(encode_chunk(item)))
+                    if writer.transport.get_write_buffer_size() > self.max_frame:
+                        await writer.drain()  # a worker that stops reading holds at most this much here
 
         session = asyncio.ensure_future(answer())
 
@@ -144,7 +160,4 @@ class LocalSessions:
         finally:
             pumper.cancel()
             session.cancel()
-
-
-def _frame(data: bytes) -> bytes:
-    return FRAME.pack(len(data)) + data
+            await asyncio.gather(session, pumper, return_exceptions=True)  # both unwound before we return

@@ -109,6 +109,26 @@ def pair(h: ServerHandle) -> tuple[dict[str, np.ndarray], ParameterServerClient,
     return init, a, b
 
 
+def waiting_exchange(h: ServerHandle, c: ParameterServerClient, g) -> tuple[threading.Thread, list]:
+    """c.exchange(0, g) in a thread, returned once its push is at the barrier (the round waits for
+    another worker); the list receives the exception the exchange ends with."""
+    err: list[BaseException] = []
+
+    def wait() -> None:
+        try:
+            c.exchange(0, g)
+        except BaseException as e:  # noqa: BLE001 - the test reads it
+            err.append(e)
+
+    t = threading.Thread(target=wait)
+    t.start()
+    deadline = time.monotonic() + 10
+    while h.call(lambda: h.core.status().pushes_in_round) < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)  # until the push is in (the condition, not the sleep, decides)
+    assert h.call(lambda: h.core.status().pushes_in_round) == 1
+    return t, err
+
+
 def sample(h: ServerHandle, name: str, labels: dict[str, str] | None = None) -> float:
     return h.call(lambda: h.core.metrics.registry.get_sample_value(name, labels or {})) or 0.0
 
@@ -217,19 +237,7 @@ def test_cancel_ends_a_wait_on_the_local_socket_and_the_server_goes_on():
     with server(workers=2) as h:
         init, a, b = pair(h)
         g = {k: np.ones_like(v) for k, v in init.items()}
-        err: list[BaseException] = []
-
-        def wait() -> None:
-            try:
-                a.exchange(0, g)
-            except BaseException as e:  # noqa: BLE001 - the test reads it
-                err.append(e)
-
-        t = threading.Thread(target=wait)
-        t.start()
-        deadline = time.monotonic() + 10
-        while h.call(lambda: h.core.status().pushes_in_round) < 1 and time.monotonic() < deadline:
-            time.sleep(0.01)  # wait until a's push is at the barrier (the condition, not the sleep, decides)
+        t, err = waiting_exchange(h, a, g)
         a.cancel()
         t.join(10)
         assert not t.is_alive() and err and isinstance(err[0], RlpsClientError)
@@ -294,3 +302,34 @@ def test_after_a_server_restart_the_client_finds_the_new_socket():
             x.close()
     finally:
         second.stop()
+
+
+def test_a_refusal_that_ends_the_local_session_raises_like_the_failed_call():
+    """A wrong token ends the session: the client's LocalSession raises the status and reason a
+    failed gRPC call would carry, and is closed (the next operation opens a new session)."""
+    with server(workers=1, token="s3cret") as h:
+        init, c = one(h, token="s3cret")
+        s = LocalSession(c._session_socket, "wrong", 10)
+        with pytest.raises(grpc.RpcError) as e:
+            s.recv()
+        assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert dict(e.value.trailing_metadata())["rlps-reason"] == "unauthenticated" and s.closed
+        c.close()
+
+
+def test_close_from_another_thread_ends_a_wait_with_cancelled_and_no_retry():
+    with server(workers=2) as h:
+        init, a, b = pair(h)
+        g = {k: np.ones_like(v) for k, v in init.items()}
+        t, err = waiting_exchange(h, a, g)
+        opened = sample(h, "rlps_sessions_open")
+        a.close()
+        t.join(10)
+        assert not t.is_alive() and err and isinstance(err[0], RlpsClientError), err
+        assert err[0].code == grpc.StatusCode.CANCELLED
+        # no retry opened a new session after the close
+        deadline = time.monotonic() + 10
+        while sample(h, "rlps_sessions_open") >= opened and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sample(h, "rlps_sessions_open") == opened - 1
+        b.close()

@@ -14,6 +14,7 @@ and hand-offs between them, which is most of a small round's latency.
 
 from __future__ import annotations
 
+import os
 import queue
 import socket
 import struct
@@ -23,6 +24,7 @@ from typing import Any
 
 import grpc
 
+from rlps.channel import MAX_MESSAGE_BYTES
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import chunk_decoder, encode_chunk
 
@@ -52,9 +54,9 @@ class SessionRefused(grpc.RpcError):
 class _Failed(grpc.RpcError):
     """A session that ended on the client's side, shaped like a failed call."""
 
-    def __init__(self, code: grpc.StatusCode, details: str):
+    def __init__(self, code: grpc.StatusCode, details: str, reason: str = ""):
         super().__init__(details)
-        self._code, self._details = code, details
+        self._code, self._details, self._reason = code, details, reason
 
     def code(self) -> grpc.StatusCode:
         return self._code
@@ -63,7 +65,7 @@ class _Failed(grpc.RpcError):
         return self._details
 
     def trailing_metadata(self):
-        return ()
+        return (("rlps-reason", self._reason),) if self._reason else ()
 
 
 def _expired() -> _Failed:
@@ -169,6 +171,10 @@ class Session:
 
 #: A local-session frame's length prefix (the .proto: JoinResponse.session_socket).
 FRAME = struct.Struct("<I")
+#: Refusals after which the server closes a local session, as they end a gRPC Session call
+#: with that status: a push cut short or stalled, a wrong token, a frame over the limit.
+ENDING_CODES = frozenset(c.value[0] for c in (grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED,
+                                              grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.RESOURCE_EXHAUSTED))
 
 
 def frame(data: bytes) -> bytes:
@@ -183,6 +189,12 @@ class LocalSession:
         try:
             self._sock.settimeout(connect_timeout)
             self._sock.connect(path)
+            # The token only to a server of our own user: /dev/shm is shared, and another user
+            # could bind a name a stopped server left free.
+            _, uid, _ = struct.unpack("3i", self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                                 struct.calcsize("3i")))
+            if uid != os.getuid():
+                raise OSError(f"{path} belongs to uid {uid}, not to this user ({os.getuid()})")
             self._sock.sendall(frame((token or "").encode()))
         except OSError:
             self._sock.close()
@@ -208,8 +220,11 @@ class LocalSession:
         return left
 
     def _broken(self) -> grpc.RpcError:
+        """The error of a socket that failed: CANCELLED when this client cancelled or closed it
+        (from another thread, say), as a cancelled gRPC call; else UNAVAILABLE (retried)."""
+        ours = self._cancelled or self.closed
         self.close()
-        return _cancelled() if self._cancelled else _ended()
+        return _cancelled() if ours else _ended()
 
     def send(self, *messages) -> None:
         data = b"".join(frame(encode_chunk(m)) for m in messages)
@@ -240,9 +255,19 @@ class LocalSession:
         return buf
 
     def recv(self):
-        """The next answer: a SessionResponse, or a memoryview for a data message."""
+        """The next answer: a SessionResponse, or a memoryview for a data message. A refusal that
+        ends the session raises like the failed gRPC call would (its status and rlps-reason)."""
         n, = FRAME.unpack(self._read(FRAME.size))
-        return self._decode(self._read(n))
+        if n > MAX_MESSAGE_BYTES:
+            self.close()
+            raise _Failed(grpc.StatusCode.RESOURCE_EXHAUSTED, f"a frame of {n} bytes from the server is over the "
+                          f"limit of {MAX_MESSAGE_BYTES}")
+        msg = self._decode(self._read(n))
+        if not isinstance(msg, memoryview) and msg.WhichOneof("payload") == "error" and msg.error.code in ENDING_CODES:
+            self.close()
+            code = next((c for c in grpc.StatusCode if c.value[0] == msg.error.code), grpc.StatusCode.UNKNOWN)
+            raise _Failed(code, msg.error.message, msg.error.reason)
+        return msg
 
     def cancel(self) -> None:
         """From any thread: a blocked recv returns at once (CANCELLED)."""
