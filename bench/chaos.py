@@ -567,6 +567,7 @@ class Chaos:
         a = self.a
         v = self.violations
         pushes: dict[str, list[float]] = {}
+        opened: dict[str, list[float]] = {}  # the opening time of the round of each of those pushes
         merged: list[dict] = []
         for life in self.lives:
             versions = [r["version"] for r in life.records]
@@ -582,7 +583,10 @@ class Chaos:
                     v.append(f"life {life.index} round {r['round']}: a worker counted twice: {ids}")
                 start = r["wall"] - r.get("duration", 0.0)
                 for w in r["workers"]:
+                    # lag is when the push was folded, after waiting for its turn: it may have
+                    # arrived any time after the round opened (start)
                     pushes.setdefault(w["id"], []).append(start + w.get("lag", 0.0))
+                    opened.setdefault(w["id"], []).append(start)
                 merged.append(r)
         # rounds redone after each resume
         redone = []
@@ -623,7 +627,11 @@ class Chaos:
             hi = cut["restored"] or end
             cut["rounds_during"] = sum(1 for r in merged if cut["wall"] <= r["wall"] <= hi)
             cut["dropped"] = any(cut["name"] in r.get("dropped", []) for r in merged if cut["wall"] <= r["wall"])
-            cut["pushes_during"] = sum(1 for p in pushes.get(cut["name"], []) if cut["wall"] + 1.0 < p < hi)
+            # During the cut: folded more than 1 s after it, in a round opened after it. A push
+            # that crossed the link before the cut can be folded much later, when it waited for
+            # the turn of a lower-index worker that was itself killed or stalled.
+            cut["pushes_during"] = sum(1 for p, o in zip(pushes.get(cut["name"], []), opened.get(cut["name"], []))
+                                       if cut["wall"] + 1.0 < p < hi and o > cut["wall"])
             nxt = [p for p in pushes.get(cut["name"], []) if p > hi]
             cut["next_push"] = round(min(nxt) - hi, 2) if nxt else None
             if cut["pushes_during"]:

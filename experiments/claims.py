@@ -171,14 +171,21 @@ def steps_percent_samples(rule: RuleStats, base: RuleStats, threshold: float, re
 
 
 def spread_ratio_samples(rule: RuleStats, base: RuleStats, reps: int, seed: int) -> np.ndarray:
-    """Bootstrap of 100 x seed-std(rule) / seed-std(Baseline-sum) (``stats.mean_seed_std``)."""
+    """Bootstrap of 100 x seed-std(rule) / seed-std(Baseline-sum) (``stats.mean_seed_std``).
+
+    A resample that draws one run only, on either side, has no spread across seeds: it is
+    undefined (NaN), not a ratio of rounding residues (which reached 1e18 % with 3 seeds).
+    With few seeds such draws are common, and the row then has no interval."""
     a = stats.align_rounds([r.reward for r in rule.runs])
     b = stats.align_rounds([r.reward for r in base.runs])
     rng = np.random.default_rng(seed)
     out = np.full(reps, np.nan)
     for i in range(reps):
-        sa = np.std(a[rng.integers(0, a.shape[0], a.shape[0])], axis=0, ddof=1).mean()
-        sb = np.std(b[rng.integers(0, b.shape[0], b.shape[0])], axis=0, ddof=1).mean()
+        ia, ib = rng.integers(0, a.shape[0], a.shape[0]), rng.integers(0, b.shape[0], b.shape[0])
+        if np.unique(ia).size < 2 or np.unique(ib).size < 2:
+            continue
+        sa = np.std(a[ia], axis=0, ddof=1).mean()
+        sb = np.std(b[ib], axis=0, ddof=1).mean()
         if sb > 0:
             out[i] = 100.0 * sa / sb
     return out

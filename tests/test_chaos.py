@@ -176,6 +176,11 @@ def test_the_checker_sees_each_kind_of_violation(tmp_path):
     alone = [r if not 1010 < r["wall"] < 1017 else _record(r["version"], ["b"], r["wall"], reward=300)
              for r in good]
     assert _checker(tmp_path, [alone], cuts=[cut])["violations"] == []
+    # a push of "a" that crossed before the cut, folded 3 s after it in a round opened before it
+    # (it waited for a lower-index worker's turn): not a push during the cut
+    waited = [dict(r, duration=4.0, workers=[{"id": "a", "lag": 3.5}, {"id": "b", "lag": 0.1}]) if r["wall"] == 1013
+              else r for r in alone]
+    assert _checker(tmp_path, [waited], cuts=[cut])["violations"] == []
     idle = [r for r in alone if not 1010 <= r["wall"] <= 1016]
     assert any("no round closed during" in v for v in _checker(tmp_path, [idle], cuts=[cut])["violations"])
 

@@ -277,9 +277,10 @@ def test_decide_known_answers():
     assert claims.decide(None, None, 100.0, paper=160.0).label == claims.UNDECIDED
 
 
-def synthetic_runs(exp: Path, g, level: dict[str, float], seed: int) -> None:
+def synthetic_runs(exp: Path, g, level: dict[str, float], seed: int, round_noise: float = 0.0) -> None:
     """Every run of grid ``g`` as a complete 50-round log at its rule's ``level`` plus a per-run
-    offset of seed noise (sd 20), saved as an experiment in ``exp``."""
+    offset of seed noise (sd 20) and per-round noise (sd ``round_noise``), saved as an
+    experiment in ``exp``."""
     runs = g.runs()
     exp.mkdir()
     store.save_experiment(exp, None, g, runs, ["rlps", "train"])
@@ -290,7 +291,8 @@ def synthetic_runs(exp: Path, g, level: dict[str, float], seed: int) -> None:
         noise = rng.normal(0, 20)
         with (rd / "rounds.jsonl").open("w") as f:
             for i in range(50):
-                f.write(json.dumps({"round": i, "env_steps": 1000 * (i + 1), "reward_mean": level[r.rule] + noise}) + "\n")
+                reward = level[r.rule] + noise + (rng.normal(0, round_noise) if round_noise else 0.0)
+                f.write(json.dumps({"round": i, "env_steps": 1000 * (i + 1), "reward_mean": reward}) + "\n")
         (rd / "done.json").write_text(json.dumps({"reason": "round budget 50 used", "complete": True}))
 
 
@@ -337,3 +339,23 @@ def test_network_claims_in_reward_units_where_the_percent_is_undefined(tmp_path)
     assert 100 < point < 200, row
     row = next(x for x in lines if x.startswith(f"{label} R-Weighted R̄ - Baseline-sum R̄ |"))
     assert "equal (no figure)" in row and "**contradicted**" not in row, row
+
+
+def test_spread_across_seeds_has_no_interval_when_resamples_draw_a_single_run(tmp_path):
+    """With 3 seeds, one resample in nine draws the same run three times on one side: no spread
+    across seeds. Those are undefined, not ratios of rounding residues (which gave intervals up
+    to 1e18 %), so the row has no interval; with 10 seeds it has a finite one."""
+    for seeds, want_interval in ((3, False), (10, True)):
+        exp = tmp_path / f"exp{seeds}"
+        g = gridmod.Grid(name="s", envs=[gridmod.EnvSpec(id="HalfCheetah-v5", max_rounds=50)],
+                         blocks=[gridmod.Block(("HalfCheetah-v5",), ("sum", "r-weighted"), ("small",), tuple(range(seeds)))])
+        synthetic_runs(exp, g, {"sum": 1000.0, "r-weighted": 1000.0}, seed=2, round_noise=5.0)
+        md = run_report(exp, tmp_path / f"out{seeds}", "--no-figures")
+        lines = md[md.index("## The paper's claims"):md.index("## Definitions")].splitlines()
+        row = next(x for x in lines if x.startswith("| HalfCheetah-v5: R-Weighted spread across seeds"))
+        ours = row.split("|")[3]
+        if want_interval:
+            lo, hi = (float(v.replace(",", "")) for v in ours.split("[")[1].split("]")[0].split(","))
+            assert 0 < lo < hi < 1000, row
+        else:
+            assert "[" not in ours and "no interval" in row, row
