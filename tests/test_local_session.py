@@ -129,6 +129,13 @@ def waiting_exchange(h: ServerHandle, c: ParameterServerClient, g) -> tuple[thre
     return t, err
 
 
+def assert_cancelled(t: threading.Thread, err: list) -> None:
+    """The waiting exchange of ``waiting_exchange`` ended at once with CANCELLED."""
+    t.join(10)
+    assert not t.is_alive() and err and isinstance(err[0], RlpsClientError), err
+    assert err[0].code == grpc.StatusCode.CANCELLED
+
+
 def sample(h: ServerHandle, name: str, labels: dict[str, str] | None = None) -> float:
     return h.call(lambda: h.core.metrics.registry.get_sample_value(name, labels or {})) or 0.0
 
@@ -239,9 +246,7 @@ def test_cancel_ends_a_wait_on_the_local_socket_and_the_server_goes_on():
         g = {k: np.ones_like(v) for k, v in init.items()}
         t, err = waiting_exchange(h, a, g)
         a.cancel()
-        t.join(10)
-        assert not t.is_alive() and err and isinstance(err[0], RlpsClientError)
-        assert err[0].code == grpc.StatusCode.CANCELLED
+        assert_cancelled(t, err)
         # a's push was counted before it went away; b's push completes the round
         assert b.exchange(0, g).version == 1
         for c in (a, b):
@@ -324,9 +329,7 @@ def test_close_from_another_thread_ends_a_wait_with_cancelled_and_no_retry():
         t, err = waiting_exchange(h, a, g)
         opened = sample(h, "rlps_sessions_open")
         a.close()
-        t.join(10)
-        assert not t.is_alive() and err and isinstance(err[0], RlpsClientError), err
-        assert err[0].code == grpc.StatusCode.CANCELLED
+        assert_cancelled(t, err)
         # no retry opened a new session after the close
         deadline = time.monotonic() + 10
         while sample(h, "rlps_sessions_open") >= opened and time.monotonic() < deadline:
