@@ -170,14 +170,17 @@ def test_same_seed_same_weights(make_server):
     assert any(not np.array_equal(a[k], c[k]) for k in a)
 
 
-def test_stale_push_pulls_the_latest_and_goes_on(make_server):
+@pytest.mark.parametrize("slow_rounds", [3, 1])
+def test_stale_push_pulls_the_latest_and_goes_on(make_server, slow_rounds):
     # w1's rollouts take far longer than the barrier timeout: rounds close without it,
     # its pushes are refused as stale and it carries on from the latest weights.
+    # With one round its first push is also its last (--max-rounds: a push without the
+    # wait for the release); a stale one must not end the worker either.
     s = make_server(workers=2, min_workers=1, aggregator="avg", barrier_timeout=0.3)
     slow_cfg = PPOConfig(**{**FAST, "min_steps": 100000})  # ~2.5 s of CartPole: many barrier timeouts
     fast_cfg = PPOConfig(**FAST)
     ws = [Worker(WorkerConfig(server=s.address, name=n, ppo=c, quiet=True, max_rounds=r, pull_timeout=60))
-          for n, c, r in (("w0", fast_cfg, 20), ("w1", slow_cfg, 3))]
+          for n, c, r in (("w0", fast_cfg, 20), ("w1", slow_cfg, slow_rounds))]
     rcs: dict[str, object] = {}
     threads = [threading.Thread(target=lambda w=w: rcs.setdefault(w.cfg.name, w.run()), daemon=True) for w in ws]
     for t in threads:
@@ -186,7 +189,7 @@ def test_stale_push_pulls_the_latest_and_goes_on(make_server):
         t.join(120)
     assert rcs == {"w0": 0, "w1": 0}
     stale = ws[1].metrics.stale_pushes._value.get()
-    assert stale >= 1 and ws[1].rounds == 3
+    assert stale >= 1 and ws[1].rounds == slow_rounds
     assert s.call(s.core.status).stragglers_dropped >= 1
 
 

@@ -398,8 +398,9 @@ class Worker:
         """Push one update for w.version and load the next version, in one exchange.
 
         A stale push (the round closed without us) loads the latest weights that came
-        with the refusal. Returns the new weights, or None when --max-rounds is reached
-        (that last update is pushed without waiting for the round to close).
+        with the refusal (or pulls them) and does not count as a round. Returns the new
+        weights, or None when --max-rounds is reached (that last update is pushed
+        without waiting for the round to close; if it is stale, the worker goes on).
         """
         import grpc
 
@@ -409,8 +410,11 @@ class Worker:
         metrics = dict(metrics or {})
         self.metrics.diagnostics(metrics)
         if self.cfg.max_rounds and self.rounds + 1 >= self.cfg.max_rounds:
-            self.accepted(norm, self.push(client, w.version, tensors, reward, loss, samples, kind, metrics))
-            return None
+            try:
+                self.accepted(norm, self.push(client, w.version, tensors, reward, loss, samples, kind, metrics))
+                return None
+            except StalePushError as e:
+                return self.go_on_from_latest(client, policy, norm, e)
         t0 = time.perf_counter()
         try:
             while True:
@@ -428,15 +432,18 @@ class Worker:
                         raise
                     self.log(f"still waiting for version {w.version + 1} (barrier)")
         except StalePushError as e:
-            self.metrics.stale_pushes.inc()
-            # stale: the round moved on without us; from the future or no weights: the server
-            # restarted from an older checkpoint (or none). Either way go on from the latest.
-            w = e.weights if e.weights is not None else self.pull(client, 0)
-            return self.load(policy, norm, w, client)
+            return self.go_on_from_latest(client, policy, norm, e)
         finally:
             self.metrics.exchange_seconds.observe(time.perf_counter() - t0)
         self.accepted(norm, new.pushed)
         return self.load(policy, norm, new, client)
+
+    def go_on_from_latest(self, client, policy, norm, e):
+        """Stale: the round moved on without us; from the future or no weights: the server
+        restarted from an older checkpoint (or none). Either way go on from the latest."""
+        self.metrics.stale_pushes.inc()
+        w = e.weights if e.weights is not None else self.pull(client, 0)
+        return self.load(policy, norm, w, client)
 
     # ----------------------------------------------------------------- calls
 
