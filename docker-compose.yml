@@ -45,6 +45,11 @@ services:
     environment:
       RLPS_HOST: 0.0.0.0
       RLPS_PORT: "50051"
+      # The Session protocol on a plain TCP port, offered at Join to workers that do not share
+      # this container's /dev/shm. The port offered is this one: a worker on another machine
+      # reaches it only where RLPS_SESSION_HOST_PORT publishes it under the same number (the
+      # default); elsewhere such a worker falls back to gRPC by itself.
+      RLPS_SESSION_PORT: "50052"
       RLPS_METRICS_PORT: "9100"
       RLPS_WORKERS: ${RLPS_WORKERS:-3}
       RLPS_MIN_WORKERS: ${RLPS_MIN_WORKERS:-1}
@@ -62,6 +67,7 @@ services:
       - checkpoints:/var/lib/rlps/checkpoints
     ports:
       - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${RLPS_GRPC_HOST_PORT:-50051}:50051
+      - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${RLPS_SESSION_HOST_PORT:-50052}:50052
       - ${RLPS_PUBLISH_ADDR:-0.0.0.0}:${RLPS_METRICS_HOST_PORT:-9100}:9100
     # The image's deploy/healthcheck.py (grpc.health.v1 Check on the server's port), with a
     # shorter interval than the image's so that the workers start sooner.

@@ -5,7 +5,8 @@
     .venv/bin/python bench/bench_server.py --only memory --k 2,256 --option server:grpc.http2.lookahead_bytes=4194304
 
 1. throughput: push and pull payload throughput (GB/s) for 40 and 400 MB models,
-   over TCP (shm=False) and over same-host shared memory (shm=True), next to raw
+   over TCP (on the gRPC Session call and on the server's TCP session port) and
+   over same-host shared memory (shm=True), next to raw
    loopback TCP moving the same bytes (the ceiling on this machine) and to gRPC
    alone moving them in rlps's chunks with rlps's options (the ceiling of the
    Python gRPC stack).
@@ -129,14 +130,20 @@ class Server:
         self.proc.wait(30)
 
 
-def client(server_address: str, name: str, shm: bool = False) -> ParameterServerClient:
-    """A benchmark client: session on, pulls reuse two buffers, shared memory only when asked."""
-    return ParameterServerClient(server_address, name=name, shm=shm, recycle=True)
+#: How a benchmark client reaches the server: over TCP with the session on the server's TCP
+#: session port ("tcp", the default without shared memory) or on the gRPC Session call
+#: ("tcp-grpc"), or on the same host with shared memory and the local socket ("shm").
+PATHS = {"tcp-grpc": dict(shm=False, tcp_session=False), "tcp": dict(shm=False), "shm": dict(shm=True)}
 
 
-def joined(server: Server, prefix: str, k: int, init: dict, shm: bool = False) -> list[ParameterServerClient]:
+def client(server_address: str, name: str, path: str = "tcp") -> ParameterServerClient:
+    """A benchmark client: session on, pulls reuse two buffers, the path of PATHS."""
+    return ParameterServerClient(server_address, name=name, recycle=True, **PATHS[path])
+
+
+def joined(server: Server, prefix: str, k: int, init: dict, path: str = "tcp") -> list[ParameterServerClient]:
     """k joined clients; the first proposes the initial weights."""
-    cs = [client(server.address, f"{prefix}{i}", shm) for i in range(k)]
+    cs = [client(server.address, f"{prefix}{i}", path) for i in range(k)]
     for c in cs:
         c.join(init)
     cs[0].propose_initial(init)
@@ -262,7 +269,7 @@ def grpc_only_gbps(nbytes: int, reps: int) -> tuple[float, float]:
         proc.join(10)
 
 
-def throughput(size_mb: int, reps: int, shm: bool = False) -> tuple[float, float]:
+def throughput(size_mb: int, reps: int, path: str = "tcp") -> tuple[float, float]:
     """(push GB/s, pull GB/s) for one model of size_mb, median of reps after a warm-up.
 
     A pull is one client fetching the released version (its two buffers reused);
@@ -275,7 +282,7 @@ def throughput(size_mb: int, reps: int, shm: bool = False) -> tuple[float, float
     server = Server(workers=reps + 2)
     cs = []
     try:
-        cs.append(client(server.address, "p0", shm))
+        cs.append(client(server.address, "p0", path))
         cs[0].join(init)
         cs[0].propose_initial(init)
         pull_t, push_t = [], []
@@ -285,7 +292,7 @@ def throughput(size_mb: int, reps: int, shm: bool = False) -> tuple[float, float
             pull_t.append(time.perf_counter() - t0)
         for i in range(reps + 1):
             if i:
-                cs.append(client(server.address, f"p{i}", shm))
+                cs.append(client(server.address, f"p{i}", path))
                 cs[-1].join(init)
             t0 = time.perf_counter()
             cs[-1].push(0, grad, reward=0.0, loss=1.0)
@@ -302,27 +309,29 @@ def run_throughput(sizes: list[int], reps: int) -> None:
     print(f"== payload throughput (GB/s, median of {reps} after a warm-up; server in its own process)")
     print("   gRPC only: a bare grpc.aio server and sync client with rlps's options and chunks, one copy per"
           " side and message")
-    print(f"{'model':>8} {'raw TCP':>8} {'gRPC push':>10} {'gRPC pull':>10} | {'TCP push':>8} {'TCP pull':>8}"
-          f" {'push/raw':>8} {'pull/raw':>8} | {'shm push':>8} {'shm pull':>8}")
+    print("   rlps over TCP on the gRPC Session call (tcp-grpc) and on the server's TCP session port (tcp)")
+    print(f"{'model':>8} {'raw TCP':>8} {'gRPC push':>10} {'gRPC pull':>10} | {'rlps gRPC':>10} {'':>6}"
+          f" | {'TCP push':>8} {'TCP pull':>8} {'push/raw':>8} {'pull/raw':>8} | {'shm push':>8} {'shm pull':>8}")
     for size in sizes:
         tcp = raw_tcp_gbps(size * MB, reps)
         gpush, gpull = grpc_only_gbps(size * MB, reps)
-        push, pull = throughput(size, reps, shm=False)
-        spush, spull = throughput(size, reps, shm=True)
-        print(f"{size:>6}MB {tcp:>8.2f} {gpush:>10.2f} {gpull:>10.2f} | {push:>8.2f} {pull:>8.2f}"
-              f" {push / tcp:>8.0%} {pull / tcp:>8.0%} | {spush:>8.2f} {spull:>8.2f}", flush=True)
+        rpush, rpull = throughput(size, reps, "tcp-grpc")
+        push, pull = throughput(size, reps, "tcp")
+        spush, spull = throughput(size, reps, "shm")
+        print(f"{size:>6}MB {tcp:>8.2f} {gpush:>10.2f} {gpull:>10.2f} | {rpush:>5.2f} {rpull:>5.2f}  "
+              f"     | {push:>8.2f} {pull:>8.2f} {push / tcp:>8.0%} {pull / tcp:>8.0%} | {spush:>8.2f} {spull:>8.2f}",
+              flush=True)
 
 
 # ------------------------------------------------------------------ barrier
 def barrier_overhead(workers: int = 8, rounds: int = 200, params: int = 9_000,
-                     exchange: bool = False, shm: bool = False) -> tuple[float, float]:
+                     exchange: bool = False, path: str = "tcp") -> tuple[float, float]:
     """(median, p99) ms from the last worker's push start until all workers hold the next version;
-    client threads in this process, each with its own connection (shm: the same-host path, with
-    the server's local-session socket)."""
+    client threads in this process, each with its own connection (`path` of PATHS)."""
     init = {"w": np.zeros(params, np.float32)}
     server = Server(workers=workers, aggregator="l-weighted", optimizer="adam")
     try:
-        cs = joined(server, "b", workers, init, shm)
+        cs = joined(server, "b", workers, init, path)
         for c in cs:
             c.pull(0)
         grads = [{"w": np.full(params, i + 1.0, np.float32)} for i in range(workers)]
@@ -365,12 +374,12 @@ def barrier_overhead(workers: int = 8, rounds: int = 200, params: int = 9_000,
 
 
 def _barrier_proc(address: str, name: str, rounds: int, params: int, value: float, exchange: bool,
-                  shm: bool, overrides: dict, ready, out) -> None:
+                  path: str, overrides: dict, ready, out) -> None:
     """One worker process: push and pull (or exchange), recording (push start, weights held) per round."""
     apply_options(overrides)
     init = {"w": np.zeros(params, np.float32)}
     grad = {"w": np.full(params, value, np.float32)}
-    c = client(address, name, shm)
+    c = client(address, name, path)
     c.join(init)
     ready.wait()
     c.pull(0)
@@ -387,7 +396,7 @@ def _barrier_proc(address: str, name: str, rounds: int, params: int, value: floa
 
 
 def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int = 9_000,
-                               exchange: bool = False, shm: bool = False) -> tuple[float, float]:
+                               exchange: bool = False, path: str = "tcp") -> tuple[float, float]:
     """Like barrier_overhead, with each worker in its own process (as in a real cluster):
     per round, max(weights held) - max(push start)."""
     import multiprocessing as mp
@@ -397,7 +406,7 @@ def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int 
     try:
         ready, out = ctx.Event(), ctx.Queue()
         procs = [ctx.Process(target=_barrier_proc, args=(server.address, f"p{i}", rounds, params, i + 1.0,
-                                                         exchange, shm, OVERRIDES, ready, out))
+                                                         exchange, path, OVERRIDES, ready, out))
                  for i in range(workers)]
         for p in procs:
             p.start()
@@ -413,17 +422,18 @@ def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int 
 
 
 def run_barrier(rounds: int) -> None:
-    print("\n== barrier overhead, 8 workers, 9k parameters, over TCP and over the same-host path"
-          " (shared memory and the local-session socket; last push starts -> all 8 hold the new weights), ms")
+    print("\n== barrier overhead, 8 workers, 9k parameters, over TCP (the gRPC Session call, the TCP session"
+          " port) and over the same-host path (shared memory and the local-session socket; last push starts"
+          " -> all 8 hold the new weights), ms")
     print(f"  {'':40} {'push + pull':>20} {'exchange':>20}")
     print(f"  {'':40} {'median':>9} {'p99':>10} {'median':>9} {'p99':>10}")
     rows = [("8 client threads in one process", barrier_overhead),
             ("8 worker processes", barrier_overhead_processes)]
     for label, fn in rows:
-        for shm in (False, True):
-            med, p99 = fn(rounds=rounds, shm=shm)
-            emed, ep99 = fn(rounds=rounds, exchange=True, shm=shm)
-            name = f"{label}, {'same host' if shm else 'tcp'}"
+        for path in PATHS:
+            med, p99 = fn(rounds=rounds, path=path)
+            emed, ep99 = fn(rounds=rounds, exchange=True, path=path)
+            name = f"{label}, {path}"
             print(f"  {name:40} {med:>9.2f} {p99:>10.2f} {emed:>9.2f} {ep99:>10.2f}", flush=True)
 
 

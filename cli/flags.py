@@ -277,6 +277,11 @@ SERVER_TRANSPORT = Group("server transport", (
     Flag("--host", "0.0.0.0", "address to bind"),
     Flag("--port", 50051, "gRPC port (0: any free port)", type=port),
     Flag("--metrics-port", 9100, "Prometheus /metrics port (0: off)", type=port),
+    Flag("--tcp-session", True, "without TLS: also serve the Session protocol on a plain TCP port (--session-port) "
+                                "for workers on other hosts (no gRPC stack on a round's path; a worker that "
+                                "cannot connect uses the Session call)"),
+    Flag("--session-port", 0, "TCP session port (0: any free port; set one where a Service or firewall must "
+                              "name it)", type=port),
     Flag("--tls-cert", None, "server certificate (PEM): enables TLS", metavar="PEM"),
     Flag("--tls-key", None, "server private key (PEM)", metavar="PEM"),
     Flag("--tls-client-ca", None, "CA (PEM) that client certificates must chain to: enables mutual TLS",

@@ -112,7 +112,7 @@ ENV PATH=/opt/rlps/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/
     LANG=C.UTF-8
 USER 10001:10001
 WORKDIR /var/lib/rlps
-EXPOSE 50051 9100
+EXPOSE 50051 50052 9100
 # deploy/healthcheck.py: for a server, grpc.health.v1 on its gRPC port; for a
 # worker, its /metrics (when --metrics-port is set) or the process being alive.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \

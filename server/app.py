@@ -25,7 +25,7 @@ from rlps.channel import SERVER_OPTIONS
 from rlps.server import checkpoint
 from rlps.server.core import ParameterServerCore, RoundRecord, Settings
 from rlps.server.interceptor import ServerInterceptor
-from rlps.server.local_session import LocalSessions
+from rlps.server.socket_sessions import SocketSessions
 from rlps.server.metrics import CallMetrics, ServerMetrics
 from rlps.server.model import warm_up
 from rlps.server.servicer import ParameterServerServicer, add_to_server
@@ -50,8 +50,12 @@ class ServerConfig:
     tls_key: str | None = None
     tls_client_ca: str | None = None
     token: str | None = None
-    #: With shared memory: serve the Session protocol on a Unix socket too (server/local_session.py).
+    #: With shared memory: serve the Session protocol on a Unix socket too (server/socket_sessions.py).
     local_session: bool = True
+    #: Without TLS: serve the Session protocol on a TCP port too (server/socket_sessions.py).
+    tcp_session: bool = True
+    #: Its port (0: any free one; give a fixed one where a Service or firewall must name it).
+    session_port: int = 0
 
 
 class RoundLog:
@@ -106,7 +110,7 @@ class ParameterServer:
         self.port = cfg.port
         self.metrics_port = None
         self._metrics_http = None
-        self.local_sessions: LocalSessions | None = None
+        self.socket_sessions: SocketSessions | None = None
 
     async def start(self) -> None:
         # torch imports its compiler stack when the first optimizer is built (seconds): do it
@@ -125,9 +129,15 @@ class ParameterServer:
         self.port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
         if self.port == 0:
             raise OSError(f"could not bind {address}")
-        if self.core.shm and self.cfg.local_session:  # before the first Join can arrive
-            self.local_sessions = LocalSessions(servicer, calls, self.cfg.token)
-            servicer.local_socket = await self.local_sessions.start()
+        # Before the first Join can arrive. The TCP port only without TLS: its frames are plaintext.
+        local = self.core.shm and self.cfg.local_session
+        tcp = self.cfg.tcp_session and creds is None
+        if local or tcp:
+            self.socket_sessions = SocketSessions(servicer, calls, self.cfg.token)
+        if local:
+            servicer.local_socket = await self.socket_sessions.start_unix()
+        if tcp:
+            servicer.session_port = await self.socket_sessions.start_tcp(self.cfg.host, self.cfg.session_port)
         await server.start()
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
@@ -144,8 +154,8 @@ class ParameterServer:
             return
         await self.health.enter_graceful_shutdown()
         await self.server.stop(grace)
-        if self.local_sessions is not None:
-            await self.local_sessions.stop()
+        if self.socket_sessions is not None:
+            await self.socket_sessions.stop()
         await self.core.drain()
         if self.checkpointer and self.core.model.initialized:
             await asyncio.to_thread(self.checkpointer.save_now, self.core)

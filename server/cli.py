@@ -37,7 +37,7 @@ def config_from(args: argparse.Namespace) -> ServerConfig:
         checkpoint_dir=args.checkpoint_dir, checkpoint_interval=args.checkpoint_interval, resume=args.resume,
         round_log=args.round_log, tensorboard=args.tensorboard or None, tls_cert=args.tls_cert,
         tls_key=args.tls_key, tls_client_ca=args.tls_client_ca, token=args.token,
-        local_session=args.local_session)
+        local_session=args.local_session, tcp_session=args.tcp_session, session_port=args.session_port)
 
 
 def check_readable(**files: str | None) -> None:

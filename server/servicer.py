@@ -123,8 +123,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         #: Counts the pushes and pulls inside Session streams (the interceptor counts whole calls).
         self.calls = calls or CallMetrics(core.metrics)
         self.chunk_bytes = chunk_bytes
-        #: The local-session socket offered to same-host workers (server/local_session.py); "" none.
+        #: The local-session socket offered to same-host workers (server/socket_sessions.py); "" none.
         self.local_socket = ""
+        #: The TCP session port offered to every worker (server/socket_sessions.py); 0 none.
+        self.session_port = 0
         # Every streaming pull keeps a chunk or two queued in gRPC until the worker's
         # window takes them: 256 pulls at once would hold the model several times over.
         # A few at a time keep memory flat in k and still fill the link.
@@ -138,6 +140,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         resp = joined_proto(joined, self.core)
         if resp.shm and self.local_socket:
             resp.session_socket = self.local_socket
+        resp.session_port = self.session_port
         return resp
 
     async def Leave(self, request: pb.LeaveRequest, context) -> pb.LeaveResponse:

@@ -68,6 +68,7 @@ class Stack:
             # choosing, read back from the container (host_port); nothing is guessed here.
             "RLPS_PUBLISH_ADDR": "127.0.0.1",
             "RLPS_GRPC_HOST_PORT": "0",
+            "RLPS_SESSION_HOST_PORT": "0",
             "RLPS_METRICS_HOST_PORT": "0",
             "PROMETHEUS_HOST_PORT": "0",
             "RLPS_WORKERS": str(WORKERS),

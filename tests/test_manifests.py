@@ -293,7 +293,8 @@ def test_manifests_agree_with_each_other_and_the_image(target):
     # ports, probes, services
     grpc_port = int(senv["RLPS_PORT"])
     ports = {p["name"]: p["containerPort"] for p in srv["ports"]}
-    assert ports == {"grpc": grpc_port, "metrics": int(senv["RLPS_METRICS_PORT"])}
+    assert ports == {"grpc": grpc_port, "session": int(senv["RLPS_SESSION_PORT"]),
+                     "metrics": int(senv["RLPS_METRICS_PORT"])}
     for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
         assert srv[probe]["grpc"]["port"] == grpc_port, probe
     assert set(image["EXPOSE"]) >= set(ports.values())
@@ -305,6 +306,8 @@ def test_manifests_agree_with_each_other_and_the_image(target):
         sp = {p["name"]: p for p in svcs[name]["spec"]["ports"]}
         assert sp["grpc"]["port"] == grpc_port and sp["grpc"]["targetPort"] == "grpc"
         assert sp["metrics"]["targetPort"] == "metrics"
+        # the session port the server offers at Join is the one the Service forwards
+        assert sp["session"]["port"] == ports["session"] and sp["session"]["targetPort"] == "session"
     host, _, port = wenv["RLPS_SERVER"].rpartition(":")
     assert host == "rlps-server" and int(port) == sp["grpc"]["port"], wenv["RLPS_SERVER"]
     # Prometheus annotations point at the metrics ports

@@ -20,7 +20,7 @@ import pytest
 
 from rlps import ParameterServerClient, shm
 from rlps.client import RlpsClientError, StalePushError
-from rlps.session import LocalSession
+from rlps.session import LocalSession, Session, TcpSession
 from rlps.server.app import ParameterServer, ServerConfig
 from rlps.server.core import Settings
 from rlps.server.interceptor import ServerInterceptor
@@ -33,9 +33,13 @@ from conftest import clients, model, scrape, weights_bytes
 
 PATHS = {
     "unary": dict(session=False, shm=False),
-    "session": dict(session=True, shm=False),
-    "session+shm": dict(session=True, shm=True),
+    "session": dict(session=True, shm=False, tcp_session=False),  # the gRPC Session call
+    "session+tcp": dict(session=True, shm=False),  # the TCP session port
+    "session+shm": dict(session=True, shm=True),  # shared memory and the local socket
 }
+#: The session each path's clients end up on (None: the unary calls).
+SESSIONS = {"unary": type(None), "session": Session, "session+tcp": TcpSession,
+            "session+shm": LocalSession if shm.available() else TcpSession}
 
 
 def wait_until(pred, timeout=10.0, what="condition"):
@@ -90,6 +94,7 @@ def test_every_path_gives_bit_identical_weights(make_server, rule):
                                    kind="parameters" if rule == "fedavg" else "gradient")
             assert {w.version for w in last} == {3}
             assert all(w.tensors["t2"].tobytes() == last[0].tensors["t2"].tobytes() for w in last)
+            assert [type(c._session) for c in cs] == [SESSIONS[name]] * 3
             results[name, tuple(order)] = weights_bytes(s)
             m = scrape(s)
             shm_pushed = m.get("rlps_shm_bytes_total{direction=push}", 0)
@@ -108,7 +113,7 @@ def test_push_then_pull_still_works_on_the_session(make_server):
     assert scrape(s)["rlps_sessions_open"] == 2
 
 
-@pytest.mark.parametrize("path", ["session", "session+shm"])
+@pytest.mark.parametrize("path", ["session", "session+tcp", "session+shm"])
 def test_one_client_shared_by_threads_pushes_while_another_thread_waits_in_pull(make_server, path):
     """gRPC allows one read in flight per call: a second thread must not use the session
     while a pull waits on it at the barrier (it takes the plain calls instead)."""
@@ -254,7 +259,7 @@ def test_shared_memory_is_not_used_across_ipc_namespaces(tmp_path):
         np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 1.0)
         # only the server's own files (its slots and local-session socket) are in its folder
         assert all(n.startswith(("rlps-srv-", "rlps-sock-")) for n in os.listdir(tmp_path)), os.listdir(tmp_path)
-        assert c._session_socket == "" and not isinstance(c._session, LocalSession)
+        assert c._session_socket == "" and isinstance(c._session, TcpSession)
         c.close()
     finally:
         proc.terminate()

@@ -133,6 +133,9 @@ def test_mutual_tls_with_token(make_server, tmp_path):
     ok.propose_initial(init)
     ok.push(0, init, reward=1, loss=1)
     assert ok.pull(1).version == 1
+    # No plaintext TCP session port beside a TLS port: the session runs on the TLS channel.
+    assert ok._session_port == 0 and (s.server.socket_sessions is None or s.server.socket_sessions.port == 0)
+    assert ok.pull(1).version == 1 and type(ok._session).__name__ in ("Session", "LocalSession")
     # Right certificate, no token: UNAUTHENTICATED.
     no_token = ParameterServerClient(target, name="b", token="", root_certificates=pki["ca.pem"].read_bytes(),
                                      private_key=pki["client.key"].read_bytes(),

@@ -24,7 +24,7 @@ import numpy as np
 from rlps import shm
 from rlps.channel import CLIENT_OPTIONS
 from rlps.parallel import copy_bytes
-from rlps.session import LocalSession, Session, SessionRefused, Watchdog
+from rlps.session import LocalSession, Session, SessionRefused, SocketSession, TcpSession, Watchdog, tcp_host
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, INLINE_LIMIT, ROLE_NAMES, Spec, chunk_data,
@@ -143,6 +143,12 @@ class ParameterServerClient:
         (JoinResponse.session_socket) instead of the gRPC stream: the same messages, read and
         written by the calling thread, with no gRPC threads between. Falls back to the
         Session call by itself. Also off with RLPS_LOCAL_SESSION=0.
+    tcp_session: otherwise run the session on the server's session port
+        (JoinResponse.session_port, offered by a server without TLS) on the host this
+        client dials: the same messages with no gRPC stack on either side, and a
+        data message's payload sent from the tensors and read into the weights
+        without copies. Falls back to the Session call by itself (a firewall, a port
+        not published). Also off with RLPS_TCP_SESSION=0.
     """
 
     def __init__(self, target: str, *, name: str = "", token: str | None = None,
@@ -150,15 +156,17 @@ class ParameterServerClient:
                  certificate_chain: bytes | None = None, timeout: float = 30.0, push_timeout: float = 600.0,
                  pull_timeout: float = 600.0, retries: int = 8, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  session: bool = True, shm: bool = True, recycle: bool = False, zero_copy: bool = False,
-                 local_session: bool = True):
+                 local_session: bool = True, tcp_session: bool = True):
         self.target = target
         self.zero_copy = zero_copy
         self.use_session = session
         self.use_shm = shm and _env_on("RLPS_SHM")
         self.use_local_session = local_session and _env_on("RLPS_LOCAL_SESSION")
+        self.use_tcp_session = tcp_session and _env_on("RLPS_TCP_SESSION")
         self._session_socket = ""  # the server's local-session socket, when its Join offered one
+        self._session_port = 0  # the server's session port, when its Join offered one
         self.recycle = recycle
-        self._session: Session | LocalSession | None = None
+        self._session: Session | SocketSession | None = None
         self._session_lock = threading.Lock()  # one operation at a time on the session
         # One push at a time owns the shared-memory push segment, until it is answered.
         self._segment_lock = threading.Lock()
@@ -249,28 +257,41 @@ class ParameterServerClient:
             self._session.close()
             self._session = None
 
-    def _open_session(self) -> Session | LocalSession | None:
+    def _open_session(self) -> Session | SocketSession | None:
         """The open session, opening one if needed; None when sessions are off or unsupported.
-        On the server's host the local socket is tried first, then the Session call."""
+        On the server's host the local socket is tried first, elsewhere the session port,
+        then the Session call."""
         if not self.use_session:
             return None
         if self._session is None or self._session.closed:
-            self._session = self._local_session()
+            self._session = self._socket_session()
             if self._session is None:
                 if self._watchdog is None:
                     self._watchdog = Watchdog()
                 self._session = Session(self._channel, self._metadata, self._watchdog)
         return self._session
 
-    def _local_session(self) -> LocalSession | None:
-        if not (self.use_local_session and self._shm_ok and self._session_socket):
-            return None
-        try:
-            return LocalSession(self._session_socket, self._token, self.timeout)
-        except OSError as e:  # another mount namespace, a server gone: the Session call serves
-            log.info("local session %s unavailable (%s): using the Session call", self._session_socket, e)
-            self._session_socket = ""  # until a Join offers one again
-            return None
+    def _socket_session(self) -> SocketSession | None:
+        if self.use_local_session and self._shm_ok and self._session_socket:
+            try:
+                return LocalSession(self._session_socket, self._token, self.timeout)
+            except OSError as e:  # another mount namespace, a server gone: the next way serves
+                log.info("local session %s unavailable (%s)", self._session_socket, e)
+                self._session_socket = ""  # until a Join offers one again
+        host = tcp_host(self.target)
+        if self.use_tcp_session and self._session_port and host:
+            try:
+                # Connecting is quick or hopeless (a port not published, a firewall dropping SYNs):
+                # a short limit, so that a worker behind one falls back in seconds, not minutes.
+                return TcpSession(host, self._session_port, self._token, min(self.timeout, 5.0))
+            except OSError as e:
+                log.info("session port %s:%d unavailable (%s): using the Session call", host, self._session_port, e)
+                self._session_port = 0  # until a Join offers it again
+        return None
+
+    def _offered_socket(self) -> bool:
+        return bool((self.use_local_session and self._shm_ok and self._session_socket)
+                    or (self.use_tcp_session and self._session_port and tcp_host(self.target)))
 
     def _session_or(self, op: Callable[[Session], T], deadline: float, plain: Callable[[], T]) -> T:
         """Run `op` on the session if this thread can have it, else `plain()` (the unary calls).
@@ -390,9 +411,10 @@ class ParameterServerClient:
         self.name = self.name or resp.worker_id
         self._shm_ok = resp.shm
         self._session_socket = resp.session_socket if resp.shm else ""
-        if (self.use_local_session and self._session_socket and isinstance(self._session, Session)
+        self._session_port = resp.session_port
+        if (self._offered_socket() and isinstance(self._session, Session)
                 and self._session_lock.acquire(blocking=False)):
-            try:  # e.g. after a server restart: move from the Session call back to the (new) local socket
+            try:  # e.g. after a server restart: move from the Session call back to the (new) socket
                 self._drop_session()
             finally:
                 self._session_lock.release()
@@ -452,8 +474,16 @@ class ParameterServerClient:
             header = self._answer(sess, "weights")
         buf = self._buffer(header.total_bytes)
         view, pos = memoryview(buf), 0
+        direct = isinstance(sess, SocketSession)
         while pos < header.total_bytes:
-            data = sess.recv()
+            if direct:  # the payload read straight into the buffer
+                got = sess.recv_into(view[pos:])
+                if isinstance(got, int):
+                    pos += got
+                    continue
+                data = got
+            else:
+                data = sess.recv()
             if not isinstance(data, memoryview):
                 data = chunk_data(data)
                 if data is None:

@@ -6,10 +6,13 @@ for its answers under its own deadline: a watchdog thread cancels the call when
 a deadline passes, so a wait at the barrier cannot hang forever, and the
 client then opens a new session (pushes are idempotent).
 
-LocalSession is the same protocol on the server's local Unix socket
-(JoinResponse.session_socket, same host only): the calling thread writes and
-reads the socket itself under the operation's deadline, with no gRPC threads
-and hand-offs between them, which is most of a small round's latency.
+SocketSession is the same protocol on one of the server's plain sockets: its
+local Unix socket (LocalSession, JoinResponse.session_socket, same host only)
+or its session port (TcpSession, JoinResponse.session_port). The calling
+thread writes and reads the socket itself under the operation's deadline, with
+no gRPC threads and hand-offs between them (most of a small round's latency),
+and a data message's payload goes from the tensors to the socket and from the
+socket to the weights without a copy.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import grpc
 
 from rlps.channel import MAX_MESSAGE_BYTES
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import chunk_decoder, encode_chunk
+from rlps.wire import chunk_decoder, data_header, data_length, encode_chunk
 
 _END = object()
 #: How long one session stream may live; operations have their own, shorter deadlines.
@@ -169,9 +172,9 @@ class Session:
             self._call.cancel()
 
 
-#: A local-session frame's length prefix (the .proto: JoinResponse.session_socket).
+#: A socket session's frame length prefix (the .proto: JoinResponse.session_socket).
 FRAME = struct.Struct("<I")
-#: Refusals after which the server closes a local session, as they end a gRPC Session call
+#: Refusals after which the server closes a socket session, as they end a gRPC Session call
 #: with that status: a push cut short or stalled, a wrong token, a frame over the limit.
 ENDING_CODES = frozenset(c.value[0] for c in (grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED,
                                               grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.RESOURCE_EXHAUSTED))
@@ -181,20 +184,58 @@ def frame(data: bytes) -> bytes:
     return FRAME.pack(len(data)) + data
 
 
-class LocalSession:
-    """One session on the server's local Unix socket, with the interface of Session."""
+def data_prefix(n: int) -> bytes:
+    """A frame's length prefix and a data chunk's header, for a payload of n bytes sent after it."""
+    head = data_header(n)
+    return FRAME.pack(len(head) + n) + head
 
-    def __init__(self, path: str, token: str | None, connect_timeout: float):
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+
+def _parts(messages) -> list:
+    """The frames of `messages` as buffers for sendmsg: a data chunk's payload is not copied."""
+    parts: list = []
+    for m in messages:
+        if isinstance(m, (bytes, bytearray, memoryview)):
+            view = memoryview(m).cast("B")
+            parts += (data_prefix(len(view)), view)
+        else:
+            parts.append(frame(encode_chunk(m)))
+    return parts
+
+
+def tcp_host(target: str) -> str | None:
+    """The host part of a gRPC target ("host:port", "dns:///host:port", "ipv4:a:p,b:p",
+    "[::1]:p"), to reach the server's session port on the same host; None for a Unix
+    socket target or one we cannot read."""
+    t = target
+    for scheme in ("dns:", "ipv4:", "ipv6:"):
+        if t.startswith(scheme):
+            t = t[len(scheme):]
+            if t.startswith("//"):  # dns://[authority]/host:port
+                t = t[2:].split("/", 1)[-1]
+            break
+    else:
+        if ":" in t.split("/")[0] and t.split(":")[0] in ("unix", "unix-abstract", "vsock"):
+            return None
+    t = t.split(",")[0]
+    if t.startswith("/") or not t:
+        return None
+    if t.startswith("["):
+        end = t.find("]")
+        return t[1:end] if end > 0 else None
+    if t.count(":") > 1:  # a bare IPv6 address (ipv6: scheme without brackets)
+        return t.rsplit(":", 1)[0] if t.rsplit(":", 1)[1].isdigit() else t
+    return t.split(":")[0] or None
+
+
+class SocketSession:
+    """One session on one of the server's plain sockets, with the interface of Session.
+
+    The calling thread writes and reads the socket itself under the operation's deadline."""
+
+    def __init__(self, sock: socket.socket, token: str | None):
+        """`sock`: connected, with the connect timeout set; this sends the token frame."""
+        self._sock = sock
         try:
-            self._sock.settimeout(connect_timeout)
-            self._sock.connect(path)
-            # The token only to a server of our own user: /dev/shm is shared, and another user
-            # could bind a name a stopped server left free.
-            _, uid, _ = struct.unpack("3i", self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
-                                                                 struct.calcsize("3i")))
-            if uid != os.getuid():
-                raise OSError(f"{path} belongs to uid {uid}, not to this user ({os.getuid()})")
             self._sock.sendall(frame((token or "").encode()))
         except OSError:
             self._sock.close()
@@ -227,19 +268,28 @@ class LocalSession:
         return _cancelled() if ours else _ended()
 
     def send(self, *messages) -> None:
-        data = b"".join(frame(encode_chunk(m)) for m in messages)
+        """Frames for the messages; a data chunk (bytes, memoryview) goes out without a copy."""
+        parts = _parts(messages)
         try:
-            self._sock.settimeout(self._timeout())
-            self._sock.sendall(data)
+            while parts:
+                self._sock.settimeout(self._timeout())
+                sent = self._sock.sendmsg(parts[:512])  # IOV_MAX is 1024 on Linux
+                while sent:
+                    n = len(parts[0])
+                    if sent >= n:
+                        sent -= n
+                        parts.pop(0)
+                    else:
+                        parts[0] = memoryview(parts[0])[sent:]
+                        sent = 0
         except socket.timeout:
             self.close()
             raise _expired() from None
         except OSError:
             raise self._broken() from None
 
-    def _read(self, n: int) -> bytearray:
-        buf = bytearray(n)
-        view, got = memoryview(buf), 0
+    def _read_into(self, view: memoryview) -> None:
+        got, n = 0, len(view)
         while got < n:
             try:
                 self._sock.settimeout(self._timeout())
@@ -252,22 +302,47 @@ class LocalSession:
             if k == 0:
                 raise self._broken()
             got += k
+
+    def _read(self, n: int) -> bytearray:
+        buf = bytearray(n)
+        self._read_into(memoryview(buf))
         return buf
 
-    def recv(self):
-        """The next answer: a SessionResponse, or a memoryview for a data message. A refusal that
-        ends the session raises like the failed gRPC call would (its status and rlps-reason)."""
+    def _length(self) -> int:
         n, = FRAME.unpack(self._read(FRAME.size))
         if n > MAX_MESSAGE_BYTES:
             self.close()
             raise _Failed(grpc.StatusCode.RESOURCE_EXHAUSTED, f"a frame of {n} bytes from the server is over the "
                           f"limit of {MAX_MESSAGE_BYTES}")
-        msg = self._decode(self._read(n))
+        return n
+
+    def _message(self, data):
+        """A decoded answer; a refusal that ends the session raises like the failed gRPC call
+        would (its status and rlps-reason)."""
+        msg = self._decode(data)
         if not isinstance(msg, memoryview) and msg.WhichOneof("payload") == "error" and msg.error.code in ENDING_CODES:
             self.close()
             code = next((c for c in grpc.StatusCode if c.value[0] == msg.error.code), grpc.StatusCode.UNKNOWN)
             raise _Failed(code, msg.error.message, msg.error.reason)
         return msg
+
+    def recv(self):
+        """The next answer: a SessionResponse, or a memoryview for a data message."""
+        return self._message(self._read(self._length()))
+
+    def recv_into(self, dst: memoryview):
+        """The next answer; a data message's bytes are read straight into `dst` (no copy) and
+        their count returned. Anything else is returned as recv() would."""
+        n = self._length()
+        head = self._read(min(n, 11))
+        parsed = data_length(head)
+        if parsed is None or parsed[0] + parsed[1] != n or parsed[0] > len(dst):
+            return self._message(head + self._read(n - len(head)))
+        size, skip = parsed
+        early = len(head) - skip
+        dst[:early] = head[skip:]
+        self._read_into(dst[early:size])
+        return size
 
     def cancel(self) -> None:
         """From any thread: a blocked recv returns at once (CANCELLED)."""
@@ -285,3 +360,37 @@ class LocalSession:
             except OSError:
                 pass
             self._sock.close()
+
+
+class LocalSession(SocketSession):
+    """The server's local Unix socket (JoinResponse.session_socket): same host only."""
+
+    def __init__(self, path: str, token: str | None, connect_timeout: float):
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            sock.settimeout(connect_timeout)
+            sock.connect(path)
+            # The token only to a server of our own user: /dev/shm is shared, and another user
+            # could bind a name a stopped server left free.
+            _, uid, _ = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                            struct.calcsize("3i")))
+            if uid != os.getuid():
+                raise OSError(f"{path} belongs to uid {uid}, not to this user ({os.getuid()})")
+        except OSError:
+            sock.close()
+            raise
+        super().__init__(sock, token)
+
+
+class TcpSession(SocketSession):
+    """The server's session port (JoinResponse.session_port), on the host the channel dials
+    (each of its addresses in turn, as gRPC tries them)."""
+
+    def __init__(self, host: str, port: int, token: str | None, connect_timeout: float):
+        sock = socket.create_connection((host, port), timeout=connect_timeout)
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small messages both ways
+        except OSError:
+            sock.close()
+            raise
+        super().__init__(sock, token)

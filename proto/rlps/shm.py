@@ -6,7 +6,7 @@ protobuf framing, HTTP/2, the kernel's socket buffers and back. A segment that
 both processes map moves a model with one memcpy on each side; gRPC then only
 carries the control message and a ShmRef (the .proto documents the contract).
 
-The server's local-session socket (rlps/local_session.py) lives there too, named alike.
+The server's local-session socket (server/socket_sessions.py) lives there too, named alike.
 Segments are plain files in the POSIX shared-memory folder, created 0600 so
 only the same user can map them, named ``rlps-<role>-<host>-<pid>-<random>``:
 the host and pid let a later process on the same host remove what a killed

@@ -211,29 +211,42 @@ class Encoded:
         self.data = data
 
 
+def data_header(n: int) -> bytes:
+    """The bytes before a data chunk's payload of n bytes: the tag of the `data` field (2,
+    length-delimited) and the length. The same in PushChunk and SessionResponse (field 2)."""
+    return b"\x12" + _varint(n)
+
+
+def data_length(head) -> tuple[int, int] | None:
+    """(payload length, header size) when `head` starts a data chunk; None otherwise."""
+    if head[:1] != b"\x12":
+        return None
+    n, shift, pos = 0, 0, 1
+    while pos < len(head) and pos <= 10:
+        b = head[pos]
+        pos += 1
+        n |= (b & 0x7F) << shift
+        shift += 7
+        if not b & 0x80:
+            return n, pos
+    return None
+
+
 def encode_chunk(item) -> bytes:
     """Serializer for a stream of chunk messages: raw bytes/memoryview -> a data chunk."""
     if isinstance(item, Encoded):
         return item.data
     if isinstance(item, (bytes, bytearray, memoryview)):
-        return b"".join((b"\x12", _varint(len(item)), item))
+        return b"".join((data_header(len(item)), item))
     return item.SerializeToString()
 
 
 def chunk_decoder(message_cls):
     """Deserializer: a plain data chunk -> memoryview of its bytes (no copy); else the message."""
     def decode(data: bytes):
-        if data[:1] == b"\x12":
-            n, shift, pos = 0, 0, 1
-            while pos < len(data):
-                b = data[pos]
-                pos += 1
-                n |= (b & 0x7F) << shift
-                shift += 7
-                if not b & 0x80:
-                    break
-            if pos + n == len(data):
-                return memoryview(data)[pos:]
+        head = data_length(data[:11])
+        if head is not None and head[0] + head[1] == len(data):
+            return memoryview(data)[head[1]:]
         return message_cls.FromString(data)
 
     return decode

@@ -17,6 +17,11 @@ spec:
       port: 50051
       targetPort: grpc
       appProtocol: grpc
+    # The Session protocol on a plain TCP port (--session-port): the same messages
+    # without gRPC's stack, offered at Join; a worker that cannot reach it uses gRPC.
+    - name: session
+      port: 50052
+      targetPort: session
     - name: metrics
       port: 9100
       targetPort: metrics
@@ -38,6 +43,11 @@ spec:
       port: 50051
       targetPort: grpc
       appProtocol: grpc
+    # The Session protocol on a plain TCP port (--session-port): the same messages
+    # without gRPC's stack, offered at Join; a worker that cannot reach it uses gRPC.
+    - name: session
+      port: 50052
+      targetPort: session
     - name: metrics
       port: 9100
       targetPort: metrics
@@ -90,6 +100,8 @@ spec:
               value: 0.0.0.0
             - name: RLPS_PORT
               value: "50051"
+            - name: RLPS_SESSION_PORT
+              value: "50052"
             - name: RLPS_METRICS_PORT
               value: "9100"
             - name: RLPS_WORKERS
@@ -109,6 +121,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50051
+            - name: session
+              containerPort: 50052
             - name: metrics
               containerPort: 9100
           startupProbe:

@@ -106,7 +106,7 @@ class RunSettings(_message.Message):
     def __init__(self, barrier_size: _Optional[int] = ..., min_workers: _Optional[int] = ..., barrier_timeout_seconds: _Optional[float] = ..., aggregator: _Optional[str] = ..., h: _Optional[float] = ..., update_kind: _Optional[_Union[UpdateKind, str]] = ..., optimizer: _Optional[str] = ..., learning_rate: _Optional[float] = ..., seed: _Optional[int] = ..., mode: _Optional[str] = ...) -> None: ...
 
 class JoinResponse(_message.Message):
-    __slots__ = ("worker_id", "worker_index", "settings", "tensors", "needs_initial_weights", "version", "shm", "session_socket")
+    __slots__ = ("worker_id", "worker_index", "settings", "tensors", "needs_initial_weights", "version", "shm", "session_socket", "session_port")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     WORKER_INDEX_FIELD_NUMBER: _ClassVar[int]
     SETTINGS_FIELD_NUMBER: _ClassVar[int]
@@ -115,6 +115,7 @@ class JoinResponse(_message.Message):
     VERSION_FIELD_NUMBER: _ClassVar[int]
     SHM_FIELD_NUMBER: _ClassVar[int]
     SESSION_SOCKET_FIELD_NUMBER: _ClassVar[int]
+    SESSION_PORT_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     worker_index: int
     settings: RunSettings
@@ -123,7 +124,8 @@ class JoinResponse(_message.Message):
     version: int
     shm: bool
     session_socket: str
-    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., needs_initial_weights: _Optional[bool] = ..., version: _Optional[int] = ..., shm: _Optional[bool] = ..., session_socket: _Optional[str] = ...) -> None: ...
+    session_port: int
+    def __init__(self, worker_id: _Optional[str] = ..., worker_index: _Optional[int] = ..., settings: _Optional[_Union[RunSettings, _Mapping]] = ..., tensors: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., needs_initial_weights: _Optional[bool] = ..., version: _Optional[int] = ..., shm: _Optional[bool] = ..., session_socket: _Optional[str] = ..., session_port: _Optional[int] = ...) -> None: ...
 
 class LeaveRequest(_message.Message):
     __slots__ = ("worker_id",)

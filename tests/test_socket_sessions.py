@@ -1,11 +1,15 @@
-"""The local session: the Session protocol on the server's Unix socket for same-host workers.
+"""Socket sessions: the Session protocol on the server's Unix socket (same-host workers)
+and on its TCP session port (the others), without gRPC.
 
-A real server (in this process, on its own loop) and real clients. Checked: same-host
-clients take the socket and end with the weights the Session call gives, bit for bit;
-a client that cannot reach the socket uses the Session call; refusals on the socket (a
-wrong token, a frame longer than the limit, bytes that do not parse) are answered with
-a SessionError and change nothing; a wait at the barrier ends at its deadline and on
-cancel(); a worker that closes its socket mid-wait is cancelled like a gRPC call.
+A real server (in this process, on its own loop) and real clients, on both sockets
+(`kind`: "unix" for a client with shared memory, "tcp" for one without). Checked:
+clients take the socket and end with the weights the Session call gives, bit for bit,
+also with pushes and pulls streamed in many frames; a client that cannot reach the
+socket uses the Session call; refusals on the socket (a wrong token, a frame longer
+than the limit, bytes that do not parse) are answered with a SessionError and change
+nothing; a wait at the barrier ends at its deadline and on cancel(); a worker that
+closes its socket mid-wait is cancelled like a gRPC call; after a server restart the
+client moves to the new server's socket.
 """
 
 from __future__ import annotations
@@ -25,10 +29,25 @@ from rlps.channel import MAX_MESSAGE_BYTES
 from rlps.client import RlpsClientError
 from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.core import Settings
-from rlps.session import FRAME, LocalSession, Session, frame
+from rlps.session import FRAME, LocalSession, Session, TcpSession, frame
 from rlps.v1 import parameter_server_pb2 as pb
+from rlps.wire import data_header
 
-pytestmark = pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+#: The session a client of each kind ends up on.
+SESSION = {"unix": LocalSession, "tcp": TcpSession}
+
+
+@pytest.fixture(params=["unix", "tcp"])
+def kind(request) -> str:
+    if request.param == "unix" and not shm.available():
+        pytest.skip("this machine has no writable /dev/shm")  # the platform's, not our module's
+    return request.param
+
+
+def client(address: str, kind: str, **kw) -> ParameterServerClient:
+    """A client that reaches the server's socket of `kind`: with shared memory the Unix
+    socket, without it the TCP session port."""
+    return ParameterServerClient(address, timeout=10, shm=kind == "unix", **kw)
 
 
 def server(workers: int = 2, token: str | None = None, **kw) -> ServerHandle:
@@ -41,10 +60,11 @@ def gradient(worker: int, rnd: int, like: dict[str, np.ndarray]) -> dict[str, np
     return {k: rng.standard_normal(v.shape).astype(v.dtype) for k, v in like.items()}
 
 
-def train(address: str, rounds: int, local: bool) -> tuple[list[type], dict[str, np.ndarray]]:
+def train(address: str, rounds: int, init: dict[str, np.ndarray] | None = None,
+          **kw) -> tuple[list[type], dict[str, np.ndarray]]:
     """Two clients in threads exchange `rounds` rounds of seeded gradients; (session types, weights)."""
-    init = model()
-    clients = [ParameterServerClient(address, name=f"w{i}", timeout=10, local_session=local) for i in range(2)]
+    init = init if init is not None else model()
+    clients = [ParameterServerClient(address, name=f"w{i}", timeout=10, **kw) for i in range(2)]
     for c in clients:
         c.join(init)
     clients[0].propose_initial(init)
@@ -82,27 +102,32 @@ def read_frame(sock: socket.socket) -> bytes:
     return exactly(n)
 
 
-def raw(path: str, token: str = "") -> socket.socket:
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.settimeout(10)
-    s.connect(path)
+def raw(c: ParameterServerClient, token: str = "") -> socket.socket:
+    """A bare connection to the socket the server offered client c, with the token frame sent."""
+    if c._session_socket:
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(10)
+        s.connect(c._session_socket)
+    else:
+        assert c._session_port
+        s = socket.create_connection(("127.0.0.1", c._session_port), timeout=10)
     s.sendall(frame(token.encode()))
     return s
 
 
-def one(h: ServerHandle, **kw) -> tuple[dict[str, np.ndarray], ParameterServerClient]:
+def one(h: ServerHandle, kind: str, **kw) -> tuple[dict[str, np.ndarray], ParameterServerClient]:
     """The initial weights and a joined client of server h that proposed them."""
     init = model()
-    c = ParameterServerClient(h.address, name="w", timeout=10, **kw)
+    c = client(h.address, kind, name="w", **kw)
     c.join(init)
     c.propose_initial(init)
     return init, c
 
 
-def pair(h: ServerHandle) -> tuple[dict[str, np.ndarray], ParameterServerClient, ParameterServerClient]:
+def pair(h: ServerHandle, kind: str) -> tuple[dict[str, np.ndarray], ParameterServerClient, ParameterServerClient]:
     """The initial weights and two joined clients a and b of server h; a proposed the weights."""
     init = model()
-    a, b = (ParameterServerClient(h.address, name=n, timeout=10) for n in "ab")
+    a, b = (client(h.address, kind, name=n) for n in "ab")
     for c in (a, b):
         c.join(init)
     a.propose_initial(init)
@@ -144,54 +169,88 @@ def closed(sock: socket.socket) -> bool:
     return sock.recv(1) == b""
 
 
-def test_same_host_clients_take_the_local_socket_and_end_with_the_session_calls_weights():
-    with server() as a, server() as b:
-        kinds_local, w_local = train(a.address, 12, local=True)
-        kinds_grpc, w_grpc = train(b.address, 12, local=False)
-        assert kinds_local == [LocalSession, LocalSession]
-        assert kinds_grpc == [Session, Session]
-        assert a.core.model.version == b.core.model.version == 12
-    assert w_local.keys() == w_grpc.keys()
-    for k in w_local:
-        np.testing.assert_array_equal(w_local[k], w_grpc[k])
+def test_clients_take_their_socket_and_end_with_the_session_calls_weights():
+    runs = {"unix": dict(shm=True), "tcp": dict(shm=False),
+            "grpc": dict(shm=False, local_session=False, tcp_session=False)}
+    if not shm.available():
+        del runs["unix"]
+    got = {}
+    for name, kw in runs.items():
+        with server() as h:
+            kinds, weights = train(h.address, 12, **kw)
+            assert h.core.model.version == 12
+        assert kinds == [SESSION.get(name, Session)] * 2, name
+        got[name] = weights
+    for name, w in got.items():
+        assert w.keys() == got["grpc"].keys()
+        for k in w:
+            np.testing.assert_array_equal(w[k], got["grpc"][k], err_msg=name)
 
 
-def test_a_client_that_cannot_reach_the_socket_uses_the_session_call():
+@pytest.mark.parametrize("chunk_bytes", [1000, 100_000])
+def test_streamed_pushes_and_pulls_on_the_tcp_port_give_the_session_calls_weights(chunk_bytes):
+    """Without shared memory the bytes travel in data frames both ways: many small ones
+    (parsed out of the server's read buffer) or ones larger than it (read straight into
+    their own), and a pull of 1.2 MB."""
+    rng = np.random.default_rng(5)
+    init = {"a": rng.standard_normal((300, 1000)).astype(np.float32), "b": rng.standard_normal(7).astype(np.float32)}
+    got = {}
+    for name, kw in {"tcp": {}, "grpc": dict(tcp_session=False)}.items():
+        with server() as h:
+            kinds, got[name] = train(h.address, 3, init, shm=False, chunk_bytes=chunk_bytes, **kw)
+        assert kinds == [TcpSession if name == "tcp" else Session] * 2
+    for k in init:
+        np.testing.assert_array_equal(got["tcp"][k], got["grpc"][k])
+        assert not np.array_equal(got["tcp"][k], init[k])
+
+
+def test_a_client_that_cannot_reach_the_socket_takes_the_next_way(kind):
     with server(workers=1) as h:
         init = model()
-        c = ParameterServerClient(h.address, name="w", timeout=10)
+        c = client(h.address, kind, name="w")
         c.join(init)
-        path = c._session_socket
-        assert path and os.path.exists(path)
-        os.unlink(path)  # as if the worker saw another mount namespace's /dev/shm
+        if kind == "unix":
+            path = c._session_socket
+            assert path and os.path.exists(path)
+            os.unlink(path)  # as if the worker saw another mount namespace's /dev/shm
+        else:
+            port = c._session_port
+            assert port
+            h.call(lambda: [s.close() for s in h.server.socket_sessions._servers  # a port not published
+                            if s.sockets and s.sockets[0].family == socket.AF_INET])
+            with pytest.raises(OSError):
+                socket.create_connection(("127.0.0.1", port), timeout=5)
         c.propose_initial(init)
         w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
         np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 0.5)
-        assert isinstance(c._session, Session) and c._session_socket == ""
+        if kind == "unix":  # the next way: the TCP session port
+            assert isinstance(c._session, TcpSession) and c._session_socket == ""
+        else:
+            assert isinstance(c._session, Session) and c._session_port == 0
         c.close()
 
 
-def test_the_local_socket_refuses_a_wrong_token_and_lets_the_right_one_in():
+def test_the_socket_refuses_a_wrong_token_and_lets_the_right_one_in(kind):
     with server(workers=1, token="s3cret") as h:
-        init, c = one(h, token="s3cret")
-        s = raw(c._session_socket, "wrong")
+        init, c = one(h, kind, token="s3cret")
+        s = raw(c, "wrong")
         err = pb.SessionResponse.FromString(read_frame(s)).error
         assert err.code == grpc.StatusCode.UNAUTHENTICATED.value[0] and err.reason == "unauthenticated"
         assert closed(s)
         s.close()
-        s = raw(c._session_socket)  # no token at all
+        s = raw(c)  # no token at all
         assert pb.SessionResponse.FromString(read_frame(s)).error.reason == "unauthenticated"
         s.close()
         w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
-        assert isinstance(c._session, LocalSession) and w.version == 1
+        assert isinstance(c._session, SESSION[kind]) and w.version == 1
         c.close()
 
 
-def test_a_frame_longer_than_the_limit_is_refused_and_changes_nothing():
+def test_a_frame_longer_than_the_limit_is_refused_and_changes_nothing(kind):
     with server(workers=1) as h:
-        init, c = one(h)
+        init, c = one(h, kind)
         before = {k: np.array(v) for k, v in c.pull(0).tensors.items()}
-        s = raw(c._session_socket)
+        s = raw(c)
         s.sendall(FRAME.pack(MAX_MESSAGE_BYTES + 1))
         err = pb.SessionResponse.FromString(read_frame(s)).error
         assert err.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0] and err.reason == "message_too_large"
@@ -204,10 +263,10 @@ def test_a_frame_longer_than_the_limit_is_refused_and_changes_nothing():
         c.close()
 
 
-def test_bytes_that_do_not_parse_are_answered_and_the_session_goes_on():
+def test_bytes_that_do_not_parse_are_answered_and_the_session_goes_on(kind):
     with server(workers=1) as h:
-        init, c = one(h)
-        s = raw(c._session_socket)
+        init, c = one(h, kind)
+        s = raw(c)
         s.sendall(frame(b"\x0a\xff\xff\xff"))  # a header field whose length runs past the end
         err = pb.SessionResponse.FromString(read_frame(s)).error
         assert err.code == grpc.StatusCode.INVALID_ARGUMENT.value[0] and err.reason == "malformed"
@@ -218,9 +277,33 @@ def test_bytes_that_do_not_parse_are_answered_and_the_session_goes_on():
         c.close()
 
 
-def test_a_wait_at_the_barrier_ends_at_its_deadline_and_the_retry_completes_the_round():
+def test_a_push_cut_short_on_the_tcp_port_counts_nothing():
+    """A raw TCP session pushes half of its declared bytes and closes: nothing is folded,
+    the round still waits for a whole push, and the next client push completes it."""
+    with server(workers=1) as h:
+        init, c = one(h, "tcp")
+        s = raw(c)
+        total = sum(v.nbytes for v in init.values())
+        header = pb.PushHeader(worker_id=c.worker_id, version=0, total_bytes=total,
+                               tensors=[t.to_proto() for t in c._join_specs])
+        s.sendall(frame(pb.SessionRequest(push=header).SerializeToString()))
+        s.sendall(frame(data_header(total // 2) + b"\0" * (total // 2)))
+        s.close()
+        deadline = time.monotonic() + 10
+        cancelled = {"method": "Session", "code": "CANCELLED"}
+        while sample(h, "rlps_grpc_requests_total", cancelled) < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)  # until the server saw the socket close (the condition decides)
+        assert sample(h, "rlps_grpc_requests_total", cancelled) == 1
+        assert h.core.model.version == 0 and h.core.status().pushes_in_round == 0
+        w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
+        assert w.version == 1
+        np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 0.5)
+        c.close()
+
+
+def test_a_wait_at_the_barrier_ends_at_its_deadline_and_the_retry_completes_the_round(kind):
     with server(workers=2) as h:
-        init, a, b = pair(h)
+        init, a, b = pair(h, kind)
         g = {k: np.ones_like(v) for k, v in init.items()}
         t0 = time.monotonic()
         with pytest.raises(RlpsClientError) as e:
@@ -234,15 +317,15 @@ def test_a_wait_at_the_barrier_ends_at_its_deadline_and_the_retry_completes_the_
         wb = b.exchange(0, g)
         t.join(30)
         assert wb.version == got["a"].version == 1
-        assert got["a"].pushed.duplicate and isinstance(a._session, LocalSession)
+        assert got["a"].pushed.duplicate and isinstance(a._session, SESSION[kind])
         np.testing.assert_array_equal(wb.tensors["t1"], init["t1"] - 0.5 * 2)  # a counted once
         for c in (a, b):
             c.close()
 
 
-def test_cancel_ends_a_wait_on_the_local_socket_and_the_server_goes_on():
+def test_cancel_ends_a_wait_on_the_socket_and_the_server_goes_on(kind):
     with server(workers=2) as h:
-        init, a, b = pair(h)
+        init, a, b = pair(h, kind)
         g = {k: np.ones_like(v) for k, v in init.items()}
         t, err = waiting_exchange(h, a, g)
         a.cancel()
@@ -253,11 +336,11 @@ def test_cancel_ends_a_wait_on_the_local_socket_and_the_server_goes_on():
             c.close()
 
 
-def test_a_worker_that_closes_its_socket_mid_wait_is_cancelled_like_a_grpc_call():
+def test_a_worker_that_closes_its_socket_mid_wait_is_cancelled_like_a_grpc_call(kind):
     with server(workers=2) as h:
-        init, a, b = pair(h)
+        init, a, b = pair(h, kind)
         open0 = sample(h, "rlps_sessions_open")  # a's own session, opened by its initial push
-        s = raw(a._session_socket)
+        s = raw(a)
         s.sendall(frame(pb.SessionRequest(pull=pb.PullRequest(worker_id=a.worker_id, min_version=1)).SerializeToString()))
         deadline = time.monotonic() + 10
         while sample(h, "rlps_sessions_open") == open0 and time.monotonic() < deadline:
@@ -281,40 +364,46 @@ def test_a_worker_that_closes_its_socket_mid_wait_is_cancelled_like_a_grpc_call(
             c.close()
 
 
-def test_after_a_server_restart_the_client_finds_the_new_socket():
+def test_after_a_server_restart_the_client_finds_the_new_socket(kind):
     """The old socket is gone: the client falls back to the Session call, re-joins the new server
-    (which offers its own socket) and moves back to a local session."""
+    (which offers its own socket) and moves back to a socket session."""
     init = model()
     first = server(workers=1).start()
     port = first.server.port
-    c = ParameterServerClient(first.address, name="w", timeout=10)
+    c = client(first.address, kind, name="w")
     c.join(init)
     c.propose_initial(init)
     c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
-    old = c._session_socket
-    assert isinstance(c._session, LocalSession)
+    old = c._session_socket or c._session_port
+    assert isinstance(c._session, SESSION[kind])
     first.stop()
-    assert not os.path.exists(old)  # a stopped server removes its socket
+    if kind == "unix":
+        assert not os.path.exists(old)  # a stopped server removes its socket
     second = ServerHandle(ServerConfig(first.cfg.settings, host="127.0.0.1", port=port)).start()
     try:
-        d = ParameterServerClient(second.address, name="d", timeout=10)
+        d = client(second.address, kind, name="d")
         d.join(init)
         d.propose_initial(init)
         w = c.pull(0)  # the old session breaks, the old socket is gone, the server forgot c: re-join
         assert w.version == 0
-        assert c._session_socket not in ("", old) and isinstance(c._session, LocalSession)
+        now = c._session_socket or c._session_port
+        assert now not in ("", 0, old) and isinstance(c._session, SESSION[kind])
+        assert now == (second.server.socket_sessions.path if kind == "unix" else second.server.socket_sessions.port)
         for x in (c, d):
             x.close()
     finally:
         second.stop()
 
 
-def test_a_refusal_that_ends_the_local_session_raises_like_the_failed_call():
-    """A wrong token ends the session: the client's LocalSession raises the status and reason a
-    failed gRPC call would carry, and is closed (the next operation opens a new session)."""
+def test_a_refusal_that_ends_the_socket_session_raises_like_the_failed_call(kind):
+    """A wrong token ends the session: the client's socket session raises the status and reason
+    a failed gRPC call would carry, and is closed (the next operation opens a new session)."""
     with server(workers=1, token="s3cret") as h:
-        init, c = one(h, token="s3cret")
-        s = LocalSession(c._session_socket, "wrong", 10)
+        init, c = one(h, kind, token="s3cret")
+        if kind == "unix":
+            s = LocalSession(c._session_socket, "wrong", 10)
+        else:
+            s = TcpSession("127.0.0.1", c._session_port, "wrong", 10)
         with pytest.raises(grpc.RpcError) as e:
             s.recv()
         assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
@@ -322,9 +411,9 @@ def test_a_refusal_that_ends_the_local_session_raises_like_the_failed_call():
         c.close()
 
 
-def test_close_from_another_thread_ends_a_wait_with_cancelled_and_no_retry():
+def test_close_from_another_thread_ends_a_wait_with_cancelled_and_no_retry(kind):
     with server(workers=2) as h:
-        init, a, b = pair(h)
+        init, a, b = pair(h, kind)
         g = {k: np.ones_like(v) for k, v in init.items()}
         t, err = waiting_exchange(h, a, g)
         opened = sample(h, "rlps_sessions_open")
