@@ -24,7 +24,10 @@ precomputed, float32, P parameters, k workers):
   memory), two variants are measured, "tcp" (``shm=False``) and "shm"
   (``shm=True``), and when it accepts ``local_session`` a third, "shm-grpc"
   (``shm=True, local_session=False``: the session on the gRPC stream instead of
-  the server's local socket); with an older client, one variant "default". ``--session
+  the server's local socket), and when it accepts ``tcp_session`` a fourth,
+  "tcp-grpc" (``shm=False, tcp_session=False``: over TCP on the gRPC stream
+  instead of the server's TCP session port, which "tcp" then uses); with an
+  older client, one variant "default". ``--session
   on|off`` passes ``session=`` too when the constructor accepts it (default:
   the client's own default), ``--client-kwargs JSON`` any other keyword. A
   client that accepts them gets ``recycle=True`` and ``zero_copy=True`` unless
@@ -480,6 +483,8 @@ def client_variants(session: str, extra: dict) -> list[tuple[str, dict]]:
         out = [("tcp", {**base, "shm": False}), ("shm", {**base, "shm": True})]
         if "local_session" in params:  # shm with the session on the gRPC stream instead of the local socket
             out.append(("shm-grpc", {**base, "shm": True, "local_session": False}))
+        if "tcp_session" in params:  # tcp with the session on the gRPC stream instead of the TCP session port
+            out.insert(1, ("tcp-grpc", {**base, "shm": False, "tcp_session": False}))
         return out
     return [("default", base)]
 
