@@ -68,6 +68,7 @@ class FrameReader(asyncio.BufferedProtocol):
         self._lo = self._hi = 0  # unparsed bytes of the scratch buffer
         self._body: memoryview | None = None  # a large frame in progress, and how much of it arrived
         self._body_got = 0
+        self._deferred = False  # a large frame's start waits in the scratch buffer until it is asked for
         self._frames: collections.deque = collections.deque()
         self._queued = 0
         self._waiter: asyncio.Future | None = None
@@ -142,6 +143,12 @@ class FrameReader(asyncio.BufferedProtocol):
                 self._deliver(bytes(self._scratch[start:start + n]))
                 self._lo = start + n
             elif FRAME.size + n > len(self._scratch):  # a large frame: read the rest straight into its buffer
+                if not self._asked():
+                    # Nobody reads yet (a push waiting for staging memory): its buffer is not
+                    # allocated, so each such push parks at most the scratch buffer here.
+                    self._deferred = True
+                    return
+                self._deferred = False
                 have = avail - FRAME.size
                 # Not zeroed (bytearray would be): recv overwrites it. Large blocks come back from
                 # malloc's free lists once one was freed, so a push's frames reuse warm pages.
@@ -169,9 +176,13 @@ class FrameReader(asyncio.BufferedProtocol):
         if self._waiter is not None and not self._waiter.done():
             self._waiter.set_result(None)
 
+    def _asked(self) -> bool:
+        """The session waits for a frame now."""
+        return self._waiter is not None and not self._waiter.done()
+
     def _pause_if_ahead(self) -> None:
         ahead = self._queued + (self._body_got if self._body is not None else 0)
-        if not self._paused and self._waiter is None and ahead >= READ_AHEAD and self.transport is not None:
+        if not self._paused and (self._deferred or (not self._asked() and ahead >= READ_AHEAD)):
             self._paused = True
             self.transport.pause_reading()
 
@@ -185,8 +196,10 @@ class FrameReader(asyncio.BufferedProtocol):
         while not self._frames:
             if self._end is not None:
                 raise self._end
-            self._resume()
             self._waiter = asyncio.get_running_loop().create_future()
+            if self._deferred:
+                self._parse()  # the large frame is asked for: its buffer now, then read on
+            self._resume()
             try:
                 await self._waiter
             finally:

@@ -425,3 +425,39 @@ def test_close_from_another_thread_ends_a_wait_with_cancelled_and_no_retry(kind)
             time.sleep(0.01)
         assert sample(h, "rlps_sessions_open") == opened - 1
         b.close()
+
+
+def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_asked():
+    """A push that waits for staging memory does not read its data: the server's reader keeps a
+    large frame's first bytes in its 64 KiB read buffer, allocates nothing for the rest and
+    pauses the socket (the kernel's buffers hold it), whatever the number of such pushes. Asked
+    for, the frame arrives byte for byte. Two frames: the first read at once, the second parked."""
+    import asyncio
+
+    from rlps.server.socket_sessions import SCRATCH_BYTES, FrameReader
+
+    first = np.random.default_rng(1).integers(0, 256, 3 << 20, dtype=np.uint8).tobytes()
+    second = np.random.default_rng(2).integers(0, 256, 3 << 20, dtype=np.uint8).tobytes()
+
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+        readers: list[FrameReader] = []
+        server = await loop.create_server(lambda: FrameReader(MAX_MESSAGE_BYTES, readers.append), "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+        sender = loop.run_in_executor(None, sock.sendall, frame(first) + frame(second))
+        deadline = loop.time() + 20
+        while not readers and loop.time() < deadline:
+            await asyncio.sleep(0.01)
+        r = readers[0]
+        assert bytes(await asyncio.wait_for(r.read(), 20)) == first
+        while not r._deferred and loop.time() < deadline:
+            await asyncio.sleep(0.01)  # until the second frame's header is in (the condition decides)
+        assert r._deferred and r._body is None and not r.transport.is_reading()
+        assert r._hi - r._lo <= SCRATCH_BYTES
+        assert bytes(await asyncio.wait_for(r.read(), 20)) == second
+        await asyncio.wait_for(sender, 20)
+        sock.close()
+        server.close()
+
+    asyncio.run(scenario())
