@@ -414,3 +414,34 @@ def test_a_client_whose_shared_memory_was_dropped_falls_back_even_without_retrie
     assert c.push(0, g).round == 0
     np.testing.assert_array_equal(c.pull(1).tensors["t0"], init["t0"] - 1.0)
     c.close()
+
+
+@pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+@pytest.mark.parametrize("rule", ["sum", "r-weighted"])
+def test_a_same_host_push_with_nan_is_refused_by_name_and_the_round_goes_on(make_server, rule):
+    """A same-host push is read in place from the worker's segment at its turn: a NaN after good
+    pushes of the round is refused with the tensor's name, the others' sums are untouched, and
+    the round's weights are those of the good pushes alone (as over TCP)."""
+    s = make_server(workers=3, aggregator=rule, optimizer="sgd", lr=1.0)
+    init = model(sizes=((300, 300), (5,)))
+    cs = clients(s, 3, init, shm=True)
+    assert all(c.info.shm for c in cs)
+    g = [{k: np.full_like(v, i + 1.0) for k, v in init.items()} for i in range(3)]
+    bad = {k: v.copy() for k, v in g[2].items()}
+    bad["t0"][7, 7] = np.nan
+    cs[0].push(0, g[0], reward=1.0, loss=1.0)
+    cs[1].push(0, g[1], reward=2.0, loss=2.0)
+    with pytest.raises(RlpsClientError) as e:
+        cs[2].push(0, bad, reward=3.0, loss=3.0)
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT and e.value.reason == "non_finite"
+    assert "tensor 't0' has non-finite values" in e.value.details
+    assert s.call(lambda: s.core.status().pushes_in_round) == 2
+    w = cs[2].exchange(0, g[2], reward=3.0, loss=3.0)
+    ref = make_server(workers=3, aggregator=rule, optimizer="sgd", lr=1.0)
+    rs = clients(ref, 3, init, shm=False)
+    for c, gi, r in zip(rs, g, (1.0, 2.0, 3.0)):
+        c.push(0, gi, reward=r, loss=r)
+    want = rs[0].pull(1)
+    assert scrape(s)["rlps_shm_bytes_total{direction=push}"] > 0
+    for k in init:
+        assert w.tensors[k].tobytes() == want.tensors[k].tobytes()
