@@ -133,7 +133,8 @@ class ParameterServer:
         local = self.core.shm and self.cfg.local_session
         tcp = self.cfg.tcp_session and creds is None
         if local or tcp:
-            self.socket_sessions = SocketSessions(servicer, calls, self.cfg.token)
+            self.socket_sessions = SocketSessions(servicer, calls, self.cfg.token,
+                                                  handshake_timeout=self.cfg.settings.header_timeout)
         if local:
             servicer.local_socket = await self.socket_sessions.start_unix()
         if tcp:

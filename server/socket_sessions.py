@@ -40,7 +40,7 @@ import grpc
 import numpy as np
 
 from rlps import shm
-from rlps.channel import MAX_MESSAGE_BYTES, READ_BUFFER_BYTES
+from rlps.channel import MAX_MESSAGE_BYTES, READ_BUFFER_BYTES, tune_session_socket
 from rlps.server import errors
 from rlps.server.interceptor import check_token
 from rlps.server.metrics import CallMetrics
@@ -83,7 +83,7 @@ class FrameReader(asyncio.BufferedProtocol):
         self.transport = transport
         sock = transport.get_extra_info("socket")
         if sock is not None and sock.family in (socket.AF_INET, socket.AF_INET6):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # a round is small messages both ways
+            tune_session_socket(sock)  # no Nagle delay, keepalive
         # Pause as soon as anything waits in the transport's buffer: the next data chunk then goes
         # to an empty buffer, which hands it to the socket directly (a non-empty one copies it).
         transport.set_write_buffer_limits(high=0)
@@ -231,12 +231,17 @@ class SocketSessions:
     """The server's end: a Unix-socket and a TCP listener, one Session per connection."""
 
     def __init__(self, servicer: ParameterServerServicer, calls: CallMetrics, token: str | None,
-                 max_frame: int = MAX_MESSAGE_BYTES):
+                 max_frame: int = MAX_MESSAGE_BYTES, handshake_timeout: float = 30.0):
+        """`handshake_timeout`: seconds a new connection may take to send its token frame (the
+        server's --header-timeout), so that connections that never speak do not pile up."""
         self.servicer, self.calls, self.max_frame = servicer, calls, max_frame
+        self.handshake_timeout = handshake_timeout
         self._expected = f"Bearer {token}".encode() if token else None
         self._decode = session_decoder()
         self._servers: list[asyncio.AbstractServer] = []
         self._tasks: set[asyncio.Task] = set()
+        #: The open connections (one session each).
+        self.connections: set[FrameReader] = set()
         self._stopping = False
         self.path = ""
         self.port = 0
@@ -297,6 +302,7 @@ class SocketSessions:
         self._servers = []
 
     def _connected(self, conn: FrameReader) -> None:
+        self.connections.add(conn)
         task = asyncio.ensure_future(self._connection(conn))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
@@ -306,7 +312,10 @@ class SocketSessions:
         try:
             if self._stopping:
                 raise asyncio.CancelledError
-            token = bytes(await conn.read()).decode(errors="replace")
+            try:
+                token = bytes(await asyncio.wait_for(conn.read(), self.handshake_timeout)).decode(errors="replace")
+            except asyncio.TimeoutError:
+                raise errors.HeaderTimeout(f"no token frame within {self.handshake_timeout:g} s") from None
             refusal = check_token(self._expected, f"Bearer {token}" if token else None)
             if refusal is not None:
                 raise refusal
@@ -328,6 +337,7 @@ class SocketSessions:
                     code=code.value[0], message="internal error in the server's session", reason="internal")))
         finally:
             self.calls.count("Session", code, t0)
+            self.connections.discard(conn)
             conn.transport.close()
 
     async def _serve(self, conn: FrameReader) -> None:

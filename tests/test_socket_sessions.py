@@ -461,3 +461,47 @@ def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_a
         server.close()
 
     asyncio.run(scenario())
+
+
+def test_a_connection_that_never_sends_its_token_is_closed_at_the_header_timeout(kind):
+    with server(workers=1, header_timeout=0.5) as h:
+        init, c = one(h, kind)
+        s = socket.create_connection(("127.0.0.1", c._session_port), timeout=10) if kind == "tcp" else None
+        if s is None:
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(10)
+            s.connect(c._session_socket)
+        err = pb.SessionResponse.FromString(read_frame(s)).error  # nothing sent: the server gives up
+        assert err.code == grpc.StatusCode.DEADLINE_EXCEEDED.value[0] and err.reason == "header_timeout"
+        assert closed(s)
+        s.close()
+        assert c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}).version == 1  # the others go on
+        c.close()
+
+
+def test_tcp_session_sockets_have_no_delay_and_keepalive_on_both_ends():
+    """A session between hosts idles at the barrier for minutes: keepalive finds a vanished peer
+    (and keeps a NAT's state) on both ends, as gRPC's pings do for the gRPC stream."""
+    from rlps import channel
+
+    with server(workers=1) as h:
+        init, c = one(h, "tcp")
+        c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
+        assert isinstance(c._session, TcpSession)
+        ends = [c._session._sock]
+        conns = h.call(lambda: [r.transport.get_extra_info("socket") for r in _readers(h)])
+        ends += conns
+        assert len(ends) >= 2
+        for sock in ends:
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+            assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE)
+            if hasattr(socket, "TCP_KEEPIDLE"):
+                assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPIDLE) == channel.SESSION_KEEPALIVE_IDLE_S
+                assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPCNT) == channel.SESSION_KEEPALIVE_PROBES
+        c.close()
+
+
+def _readers(h: ServerHandle) -> list:
+    """The server's open TCP session connections (their FrameReaders)."""
+    return [r for r in h.server.socket_sessions.connections
+            if (sk := r.transport.get_extra_info("socket")) is not None and sk.family == socket.AF_INET]

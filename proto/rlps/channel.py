@@ -126,3 +126,26 @@ CLIENT_OPTIONS: list[tuple[str, int]] = _COMMON + [
     # keepalives and reconnects, unlike workers in their own processes.
     ("grpc.use_local_subchannel_pool", 1),
 ]
+
+
+# ---------------------------------------------------------------- socket sessions
+#: TCP keepalive of a session on the server's TCP port (both ends), as gRPC's pings
+#: above: a peer whose host vanished is noticed after about 20 + 4 x 5 = 40 s even
+#: while the session waits at the barrier, and a NAT or firewall between the hosts
+#: keeps the idle connection's state.
+SESSION_KEEPALIVE_IDLE_S = 20
+SESSION_KEEPALIVE_INTERVAL_S = 5
+SESSION_KEEPALIVE_PROBES = 4
+
+
+def tune_session_socket(sock) -> None:
+    """Options of a TCP session socket (server/socket_sessions.py, rlps.session.TcpSession):
+    no Nagle delay (a round is small messages both ways) and the keepalive above."""
+    import socket
+
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    for name, value in (("TCP_KEEPIDLE", SESSION_KEEPALIVE_IDLE_S), ("TCP_KEEPINTVL", SESSION_KEEPALIVE_INTERVAL_S),
+                        ("TCP_KEEPCNT", SESSION_KEEPALIVE_PROBES)):
+        if hasattr(socket, name):  # Linux; elsewhere the system's keepalive timings
+            sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)

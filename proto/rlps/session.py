@@ -27,7 +27,7 @@ from typing import Any
 
 import grpc
 
-from rlps.channel import MAX_MESSAGE_BYTES
+from rlps.channel import MAX_MESSAGE_BYTES, tune_session_socket
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import chunk_decoder, data_header, data_length, encode_chunk
 
@@ -389,7 +389,7 @@ class TcpSession(SocketSession):
     def __init__(self, host: str, port: int, token: str | None, connect_timeout: float):
         sock = socket.create_connection((host, port), timeout=connect_timeout)
         try:
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small messages both ways
+            tune_session_socket(sock)
         except OSError:
             sock.close()
             raise
