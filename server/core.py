@@ -66,9 +66,12 @@ log = logging.getLogger("rlps.server")
 
 _KINDS = {"gradient": pb.GRADIENT, "parameters": pb.PARAMETERS}
 _KNOWN_KINDS = frozenset(pb.UpdateKind.values())
-#: Models below this size are merged and stepped on the event loop (well under a
-#: millisecond); larger ones in a thread so that health checks and metrics stay responsive.
-_INLINE_STEP_BYTES = 1 << 20
+#: Models below this size are folded, merged and stepped on the event loop (each a few ms
+#: at most); larger ones in a thread so that health checks and metrics stay responsive. The
+#: thread hop per push costs more than it frees below about 4 MiB: the paper's large network
+#: (750k, 3 MB), 8 workers, same host: 19.6-21.2 ms per round with a hop per push, 15.0-16.0
+#: inline (bench/bench_round.py, alternated, docs/benchmarks.md).
+_INLINE_STEP_BYTES = 1 << 22
 
 
 @dataclass
