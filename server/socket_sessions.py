@@ -187,7 +187,9 @@ class FrameReader(asyncio.BufferedProtocol):
             self.transport.pause_reading()
 
     def _resume(self) -> None:
-        if self._paused and self._end is None:
+        """Read on, unless a large frame waits to be asked for: its first bytes may fill the
+        scratch buffer, and a read into a full buffer would be a fatal error of the transport."""
+        if self._paused and self._end is None and not self._deferred:
             self._paused = False
             self.transport.resume_reading()
 

@@ -431,7 +431,11 @@ def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_a
     """A push that waits for staging memory does not read its data: the server's reader keeps a
     large frame's first bytes in its 64 KiB read buffer, allocates nothing for the rest and
     pauses the socket (the kernel's buffers hold it), whatever the number of such pushes. Asked
-    for, the frame arrives byte for byte. Two frames: the first read at once, the second parked."""
+    for, the frame arrives byte for byte. The first large frame is read at once; three small ones
+    and the second large one arrive unasked: the small ones are taken without waking the socket
+    (which would read the parked frame into the scratch buffer until it is full, and a read into
+    a full buffer is a fatal error of the transport: seen with 24 pushes of 40 MB), then the
+    parked one."""
     import asyncio
 
     from rlps.server.socket_sessions import SCRATCH_BYTES, FrameReader
@@ -445,7 +449,9 @@ def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_a
         server = await loop.create_server(lambda: FrameReader(MAX_MESSAGE_BYTES, readers.append), "127.0.0.1", 0)
         port = server.sockets[0].getsockname()[1]
         sock = socket.create_connection(("127.0.0.1", port), timeout=30)
-        sender = loop.run_in_executor(None, sock.sendall, frame(first) + frame(second))
+        smalls = [b"s1", b"s2", b"s3"]
+        sender = loop.run_in_executor(None, sock.sendall,
+                                      frame(first) + b"".join(frame(x) for x in smalls) + frame(second))
         deadline = loop.time() + 20
         while not readers and loop.time() < deadline:
             await asyncio.sleep(0.01)
@@ -455,6 +461,10 @@ def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_a
             await asyncio.sleep(0.01)  # until the second frame's header is in (the condition decides)
         assert r._deferred and r._body is None and not r.transport.is_reading()
         assert r._hi - r._lo <= SCRATCH_BYTES
+        for x in smalls:
+            assert bytes(await asyncio.wait_for(r.read(), 20)) == x
+            await asyncio.sleep(0.05)  # the loop may serve the socket (it must not be reading)
+            assert r._deferred and r._body is None and not r.transport.is_reading()
         assert bytes(await asyncio.wait_for(r.read(), 20)) == second
         await asyncio.wait_for(sender, 20)
         sock.close()
