@@ -515,3 +515,17 @@ def _readers(h: ServerHandle) -> list:
     """The server's open TCP session connections (their FrameReaders)."""
     return [r for r in h.server.socket_sessions.connections
             if (sk := r.transport.get_extra_info("socket")) is not None and sk.family == socket.AF_INET]
+
+
+@pytest.mark.parametrize("target, host", [
+    ("localhost:50051", "localhost"), ("10.0.0.1:80", "10.0.0.1"), ("server", "server"),
+    ("dns:///server:50051", "server"), ("dns://8.8.8.8/host:5", "host"), ("dns:server:5", "server"),
+    ("ipv4:127.0.0.1:5,127.0.0.2:6", "127.0.0.1"), ("[::1]:50051", "::1"), ("ipv6:[::1]:5", "::1"),
+    ("ipv6:::1", None), ("unix:/tmp/x", None), ("unix:///tmp/x", None), ("unix-abstract:x", None),
+])
+def test_the_tcp_session_host_is_read_from_the_grpc_target(target, host):
+    """The session port is reached on the host the channel dials; a target whose host cannot be
+    read (a Unix socket, a bare IPv6 address) gets no TCP session (the Session call serves)."""
+    from rlps.session import tcp_host
+
+    assert tcp_host(target) == host

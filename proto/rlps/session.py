@@ -222,8 +222,8 @@ def tcp_host(target: str) -> str | None:
     if t.startswith("["):
         end = t.find("]")
         return t[1:end] if end > 0 else None
-    if t.count(":") > 1:  # a bare IPv6 address (ipv6: scheme without brackets)
-        return t.rsplit(":", 1)[0] if t.rsplit(":", 1)[1].isdigit() else t
+    if t.count(":") > 1:  # a bare IPv6 address: host and port cannot be told apart
+        return None
     return t.split(":")[0] or None
 
 
