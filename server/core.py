@@ -41,6 +41,7 @@ are not bit-for-bit reproducible across runs (sync runs are).
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import os
 import time
@@ -58,7 +59,8 @@ from rlps.server.records import (Ack, Joined, RoundRecord, Status, WorkerStatus,
                                  mean_metrics)
 from rlps.server.released import Released
 from rlps.server.rules import Robust, Update, make_rule
-from rlps.server.sums import BufferTooLarge, RoundBuffer, RoundSums, all_finite, clip_scale, plan, push_norm
+from rlps.server.sums import (BufferTooLarge, RoundBuffer, RoundSums, Run, all_finite, checked_norm, clip_scale,
+                              plan, push_norm)
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
 
@@ -206,8 +208,13 @@ class Arrival:
     norm: float = 0.0
     clipped: bool = False
     row: int = -1
-    #: Set when this push may fold (every lower active worker is in).
+    #: Set when this push may fold (every lower active worker is in), or when the push
+    #: before it folded this one with its own (`folded` is then already true).
     turn: asyncio.Event = field(default_factory=asyncio.Event)
+    #: Once its bytes are in and it waits for its turn: what the fold needs (its specs, its
+    #: payload, whether that is a shared-memory segment still to be checked, its staging
+    #: buffer), so that the push whose turn comes first can fold it too.
+    ready: tuple[list[Spec], memoryview, bool, bytearray | None] | None = None
     #: Resolved when a staging buffer is granted to a waiting push.
     stage: asyncio.Future | None = None
     staged: bool = False
@@ -400,6 +407,8 @@ class ParameterServerCore:
         self._drop_stragglers_if_due()
         self._wake_turns()
         work, buffer = await self._receive_push(arrival, header, data, specs, segment)
+        if arrival.folded:  # folded with the pushes before it, in one pass: committed already
+            return self._ack(version)
         # From here the push is committed: a fold in a thread cannot be stopped, so the fold
         # and its bookkeeping run to the end even if this handler is cancelled (a retry then
         # finds the push in and is acknowledged as a duplicate, never folded twice).
@@ -408,11 +417,25 @@ class ParameterServerCore:
         return await asyncio.shield(commit)
 
     async def _commit(self, work: tuple, arrival: Arrival, buffer: bytearray | None, version: int) -> Ack:
+        followers = self._followers(arrival)
         try:
-            await self._offload(*work)
+            if followers:
+                followers = self._fold_together(arrival, followers)
+            else:
+                await self._offload(*work)
         except BaseException:
             self._abandon(arrival, buffer)
             raise
+        self._folded(arrival, buffer, version)
+        for a in followers:
+            self._folded(a, a.ready[3], version)
+            a.turn.set()  # its handler answers it
+        self._wake_turns()
+        self._close_soon()
+        return self._ack(version)
+
+    def _folded(self, arrival: Arrival, buffer: bytearray | None, version: int) -> None:
+        """The bookkeeping of a push that is in the round's sums."""
         member = arrival.member
         arrival.folded = True
         member.last_push_at = time.monotonic()
@@ -422,9 +445,50 @@ class ParameterServerCore:
         arrival.done.set_result(True)
         self._unstage(arrival, buffer)
         self._observe_push(arrival)
-        self._wake_turns()
-        self._close_soon()
-        return self._ack(version)
+
+    def _followers(self, arrival: Arrival) -> list[Arrival]:
+        """The pushes whose turns come right after this one's and that are in already, when
+        they can fold with it in one pass (`_fold_together`): small models (folded on the
+        event loop, so nothing can happen to them meanwhile), sums (not a buffered rule),
+        no clipping, the same plan. In worker-index order, as the turns would go."""
+        if (self.model.nbytes >= _INLINE_STEP_BYTES or self.clip_norm is not None
+                or not isinstance(self.sums, RoundSums) or arrival.ready is None):
+            return []
+        runs, out = self._runs(arrival.ready[0]), []
+        # members are in index order (a member's index is its place): the ones after this push's
+        for m in itertools.islice(self.members.values(), arrival.member.index + 1, None):
+            if not m.active:
+                continue
+            a = self.round.arrivals.get(m.worker_id)
+            if a is None and self.round.timed_out:
+                continue  # not waited for: the turns skip it too
+            if a is None or a.folded or a.ready is None or self._runs(a.ready[0]) is not runs:
+                break
+            out.append(a)
+        return out
+
+    def _fold_together(self, leader: Arrival, followers: list[Arrival]) -> list[Arrival]:
+        """Check the shared-memory pushes among them, then fold the leader and the followers
+        up to the first that fails its check with RoundSums.fold_many: the sums of folding
+        them one by one, bit for bit. Returns the followers folded (one that failed is refused
+        at its own turn, which comes next); the leader's own refusal raises, folding none."""
+        group = []
+        for a in (leader, *followers):
+            specs, payload, in_shm, _ = a.ready
+            if in_shm:
+                try:
+                    a.norm = self._validate(specs, payload, self._runs(specs))
+                except errors.Refused:
+                    if a is leader:
+                        raise
+                    break
+            group.append(a)
+        self.sums.fold_many([a.ready[1] for a in group], self._runs(leader.ready[0]), [a.score for a in group])
+        for a in group:
+            if a.ready[2]:
+                self._count_shm_push(a.ready[0])
+        self.metrics.folded_together.inc(len(group) - 1)
+        return group[1:]
 
     # ------------------------------------------------------------- async policy
     async def _push_async(self, member: Member, header: pb.PushHeader, data: AsyncIterator[bytes],
@@ -465,17 +529,21 @@ class ParameterServerCore:
         try:
             if segment is not None:
                 await self._expect_no_data(data)
+                arrival.ready = (specs, segment, True, None)
                 await self._wait(arrival.turn)
                 work = (self._validate_and_fold, specs, segment, arrival)
             else:
                 buffer = await self._stage(arrival)
                 payload = await self._receive(specs, data, header.total_bytes, buffer)
+                arrival.norm = await self._checked(specs, payload, self._runs(specs))
+                arrival.ready = (specs, payload, False, buffer)
                 await self._wait(arrival.turn)
                 work = (self._fold, specs, payload, arrival)
             if then is not None:
                 await then()
         except BaseException:
-            self._abandon(arrival, buffer)
+            if not arrival.folded:  # else the push before it folded it: it is in, whatever happens here
+                self._abandon(arrival, buffer)
             raise
         return work, buffer
 
@@ -558,6 +626,7 @@ class ParameterServerCore:
             else:
                 buffer = bytearray(sum(s.nbytes for s in specs))
                 payload = await self._receive(specs, data, header.total_bytes, buffer)
+                await self._checked(specs, payload)
             if self.model.specs is None:
                 self.set_layout(specs)
             self.model.initialize(split(specs, payload))
@@ -573,7 +642,7 @@ class ParameterServerCore:
     # ------------------------------------------------------------- data path
     async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes], declared: int,
                        buffer: bytearray) -> memoryview:
-        """Stream a payload into a staging buffer and validate it; nothing is folded yet."""
+        """Stream a payload into a staging buffer (its length checked); nothing is folded yet."""
         total = sum(s.nbytes for s in specs)
         if declared and declared != total:
             raise errors.InvalidUpdate(
@@ -595,46 +664,55 @@ class ParameterServerCore:
             if declared:
                 raise errors.StreamCut(f"stream cut off mid-push after {pos} of {total} bytes; nothing was counted")
             raise errors.InvalidUpdate(f"stream ended after {pos} of {total} bytes", "wrong_length")
-        payload = view[:total]
-        await self._offload(self._validate, specs, payload)
-        self.metrics.push_bytes.inc(total)
-        return payload
+        return view[:total]
+
+    async def _checked(self, specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float:
+        """Validate a streamed payload (`_validate`) and count its bytes."""
+        norm = await self._offload(self._validate, specs, payload, runs)
+        self.metrics.push_bytes.inc(len(payload))
+        return norm
 
     @staticmethod
-    def _validate(specs: list[Spec], payload: memoryview) -> None:
-        """Every value finite, checked run by run on the native dtype (tensor by tensor
-        only to name the culprit)."""
-        if all(all_finite(r.values(payload)) for r in plan(specs)):
-            return
+    def _validate(specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float:
+        """Every value finite, checked run by run on the native dtype (tensor by tensor only
+        to name the culprit). Returns the L2 norm of the PARAMETER values, measured in the
+        same pass; `runs` is the fold's plan (then the norm is the fold's), else the
+        payload's own runs (an INITIAL push: no norm wanted)."""
+        norm = checked_norm(payload, runs if runs is not None else plan(specs))
+        if norm is not None:
+            return norm
         values = split(specs, payload)
         bad = next(s for s in specs if not all_finite(_numeric(values[s.name], s)))
         raise errors.InvalidUpdate(f"tensor {bad.name!r} has non-finite values", "non_finite")
 
-    def _fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
-        """Fold one validated push: its norm measured while folding, or, with --clip-norm,
-        first (and the push scaled down to the bound when above it)."""
-        runs = self._plans.get(id(specs))  # specs lists are kept in _accepted_layouts or built anew
+    def _runs(self, specs: list[Spec]) -> list[Run]:
+        """The fold's plan of a push with these specs (cached: specs lists are kept in
+        _accepted_layouts or built anew)."""
+        runs = self._plans.get(id(specs))
         if runs is None or runs[0] is not specs:
             runs = self._plans[id(specs)] = (specs, self.sums.plan(specs))
             if len(self._plans) > 32:
                 self._plans.pop(next(iter(self._plans)))
-        runs = runs[1]
+        return runs[1]
+
+    def _fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
+        """Fold one validated push (its norm was measured by the check), with --clip-norm
+        first measured exactly and scaled down to the bound when above it."""
+        runs = self._runs(specs)
         scale = None
         if self.clip_norm is not None:
             arrival.norm = push_norm(payload, runs)
             scale = clip_scale(arrival.norm, self.clip_norm)
             arrival.clipped = scale is not None
         try:
-            out = self.sums.fold_payload(payload, runs, arrival.score, scale, measure=self.clip_norm is None)
+            out = self.sums.fold_payload(payload, runs, arrival.score, scale, measure=False)
         except BufferTooLarge as e:  # more pushes than the buffer may hold: refuse this one
             raise errors.InvalidUpdate(str(e), "buffer_full") from None
         if isinstance(self.sums, RoundBuffer):
-            arrival.row, out = out
-        if out is not None:
-            arrival.norm = out
+            arrival.row = out[0]
 
     def _validate_and_fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
-        self._validate(specs, payload)
+        arrival.norm = self._validate(specs, payload, self._runs(specs))
         self._fold(specs, payload, arrival)
         self._count_shm_push(specs)
 
@@ -851,11 +929,15 @@ class ParameterServerCore:
                 log.exception("round listener failed")
 
     def _step(self, alpha: float, beta: float, rows: list[int]):
+        update = None
         if isinstance(self.rule, Robust):
             self._robust = self.rule.merge(self.sums, rows, self.model.update_buffers)
         else:
-            self.sums.merged_into(alpha, beta, self.model.update_buffers)
-        self.model.step(self.sums.statistics(), self.kind)
+            buffers = self.model.update_buffers
+            update = self.sums.merged_views(alpha, beta, {n: b.dtype for n, b in buffers.items()})
+            if update is None:
+                self.sums.merged_into(alpha, beta, buffers)
+        self.model.step(self.sums.statistics(), self.kind, update)
         self.model.release()
         if self.after_step is None:
             return None

@@ -66,6 +66,9 @@ class ServerMetrics:
             "computed on (0: fresh).", buckets=_STALENESS, registry=r)
         self.clipped_pushes = Counter(
             "rlps_clipped_pushes_total", "Accepted pushes --clip-norm scaled down.", registry=r)
+        self.folded_together = Counter(
+            "rlps_pushes_folded_together_total", "Pushes folded in one pass with an earlier push of their round "
+            "(they were in when its turn came).", registry=r)
         self.discarded_pushes = Counter(
             "rlps_discarded_pushes_total", "Pushes a robust rule (krum, median, trimmed-mean) left out entirely.",
             registry=r)

@@ -101,16 +101,18 @@ class Model:
             for s, _ in self.parameters()}
         self.release()
 
-    def step(self, statistics: Mapping[str, np.ndarray], kind: str) -> None:
-        """Apply one round from `update_buffers`: an optimizer step on gradients, or new
-        parameters (FedAvg). STATISTIC tensors always get the round's summed increments added.
+    def step(self, statistics: Mapping[str, np.ndarray], kind: str,
+             update: Mapping[str, np.ndarray] | None = None) -> None:
+        """Apply one round from `update` (default: `update_buffers`): an optimizer step on
+        gradients, or new parameters (FedAvg). STATISTIC tensors always get the round's summed
+        increments added.
         """
         assert self.optimizer is not None
+        arrays = self.update_buffers if update is None else update
         with torch.no_grad():
             # Check everything before touching the model: each push was finite, but their
             # sum can still overflow the tensor's dtype (float16).
-            update = {s.name: torch.from_numpy(self.update_buffers[s.name]).to(t.dtype)
-                      for s, t in self.parameters()}
+            update = {s.name: torch.from_numpy(arrays[s.name]).to(t.dtype) for s, t in self.parameters()}
             incs = {n: torch.from_numpy(np.asarray(v)).to(self.tensors[n].dtype).reshape(self.tensors[n].shape)
                     for n, v in statistics.items()}
             bad = [n for n, u in (*update.items(), *incs.items()) if not _finite(u)]

@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence, TypeVar
 
 import numpy as np
-import torch
 
 from rlps.parallel import parallel
 from rlps.v1 import parameter_server_pb2 as pb
@@ -45,9 +44,10 @@ T = TypeVar("T")
 
 def as_numeric(array: np.ndarray, spec: Spec) -> np.ndarray:
     """A wire array as NumPy can compute with it: itself, or float32 values for bfloat16
-    (stored as uint16 words; NumPy has no bfloat16)."""
+    (stored as uint16 words; NumPy has no bfloat16). A bfloat16 is the upper half of a
+    float32, so the widening is exact; read-only payloads need no copy first."""
     if spec.dtype == pb.BFLOAT16:
-        return torch.from_numpy(array.view(np.int16)).view(torch.bfloat16).to(torch.float32).numpy()
+        return (array.view(np.uint16).astype(np.uint32) << 16).view(np.float32)
     return array
 
 
@@ -63,9 +63,13 @@ def all_finite(a: np.ndarray) -> bool:
         return True
     acc = np.float32 if flat.dtype.itemsize < 4 else None  # float16 sums overflow at 65504
 
+    @np.errstate(over="ignore", invalid="ignore")
     def check(lo: int, hi: int) -> bool:
         part = flat[lo:hi]
-        if np.isfinite(np.add.reduce(part, dtype=acc)):
+        # float32/64: the sum of squares (vecdot: ~2x the speed of a pairwise sum on data not in
+        # the cache; squares overflow sooner, which only sends more arrays to the blocks)
+        total = np.vecdot(part, part) if acc is None else np.add.reduce(part, dtype=acc)
+        if np.isfinite(total):
             return True
         return all(np.isfinite(part[i:i + BLOCK]).all() for i in range(0, hi - lo, BLOCK))
 
@@ -87,7 +91,8 @@ def chunked(n: int, fn: Callable[[int, int, np.ndarray], T]) -> list[T]:
         if c0 >= c1:
             return []
         tmp = np.empty(min(BLOCK, n), np.float64)
-        return [fn(c * BLOCK, min(n, (c + 1) * BLOCK), tmp) for c in range(c0, c1)]
+        with np.errstate(over="ignore", invalid="ignore"):  # overflowing squares are handled, not warned
+            return [fn(c * BLOCK, min(n, (c + 1) * BLOCK), tmp) for c in range(c0, c1)]
 
     return [r for part in parallel(n, run) for r in part]
 
@@ -96,17 +101,53 @@ def _sum_sq(v: np.ndarray, t: np.ndarray) -> float:
     """Sum of squares of one chunk that a fold has just read (it is in the cache): the push's
     norm for the metric and the round log at the cost of about a third of the fold.
 
-    float32 and float64 chunks are reduced in their own precision with einsum (no float64
-    temporary: relative error ~1e-7 for float32, far below what a norm is read for); a chunk
+    float32 and float64 chunks are reduced in their own precision with vecdot (no float64
+    temporary: relative error ~1e-7 for float32, far below what a norm is read for; NumPy's
+    own loop on one thread, unlike np.dot's BLAS, whose threads would make the bits depend
+    on the core count, and about 1.5x faster than einsum on data not in the cache); a chunk
     whose squares overflow that (a liar's 1e30) and narrower dtypes go through exact float64
     squares. --clip-norm, whose bound changes the weights, measures with push_norm instead."""
     if v.dtype.itemsize >= 4:
-        sq = float(np.einsum("i,i->", v, v))
+        sq = float(np.vecdot(v, v))
         if math.isfinite(sq):
             return sq
     t = t[:v.size]
     np.multiply(v, v, out=t, dtype=np.float64)
     return float(np.add.reduce(t))
+
+
+def _checked_sq(v: np.ndarray, t: np.ndarray) -> float | None:
+    """Sum of squares of one chunk, or None if it holds a NaN or inf. A sum of squares is
+    finite only if every value is, so one in-precision reduction (as in `_sum_sq`, faster
+    than the pairwise sum of a plain check) both validates the chunk and measures its norm; only a
+    non-finite sum (a real NaN/inf, or finite values whose squares overflow) looks closer."""
+    if v.dtype.itemsize >= 4:
+        sq = float(np.vecdot(v, v))
+        if math.isfinite(sq):
+            return sq
+    if not np.isfinite(v).all():
+        return None
+    t = t[:v.size]
+    np.multiply(v, v, out=t, dtype=np.float64)
+    return float(np.add.reduce(t))
+
+
+def checked_norm(payload, runs: Sequence["Run"]) -> float | None:
+    """Validate a push and measure it in one pass: None if any value is NaN or inf, else the
+    L2 norm of its PARAMETER values (statistics are checked, not measured). The chunks are
+    those of the fold (`chunked` over the same runs), so the norm is the same bits as one
+    measured while folding, on every path and core count."""
+    squares: list[float] = []
+    arrays = []
+    for r in runs:
+        v = r.values(payload)
+        parts = chunked(v.size, lambda lo, hi, tmp, v=v: _checked_sq(v[lo:hi], tmp))
+        if any(x is None for x in parts):
+            return None
+        if r.parameter:
+            squares.extend(parts)
+            arrays.append(v)
+    return _norm_of(squares, arrays)
 
 
 def _norm_of(squares: Sequence[float], arrays: Sequence[np.ndarray]) -> float:
@@ -240,62 +281,74 @@ class RoundSums:
         its PARAMETER values, measured while folding (None with measure=False). With `scale`
         (clipping: the caller has measured the norm already) the PARAMETER values are
         multiplied by it, and nothing is measured."""
-        return self._fold([(r.values(payload), r.elem_offset, r.parameter, r.dtype) for r in runs], score, scale,
-                          measure)
+        metas = [(r.elem_offset, r.parameter, r.dtype) for r in runs]
+        return self._fold(metas, [[r.values(payload) for r in runs]], [score], [scale], measure)[0]
+
+    def fold_many(self, payloads: Sequence[object], runs: Sequence[Run], scores: Sequence[float]) -> None:
+        """Add several validated pushes with one plan, in order, as fold_payload(measure=False)
+        one by one would, bit for bit: block by block, every push's values in turn, so a block
+        of the sums stays in the cache for all of them instead of streaming through memory
+        once per push (the pushes of a round that are in when one gets its turn)."""
+        metas = [(r.elem_offset, r.parameter, r.dtype) for r in runs]
+        self._fold(metas, [[r.values(p) for r in runs] for p in payloads], list(scores), [None] * len(payloads),
+                   False)
 
     def fold(self, values: Mapping[str, np.ndarray], score: float, scale: float | None = None,
              measure: bool = True) -> float | None:
         """Add one validated update given tensor by tensor (float arrays; bfloat16 as float32)."""
-        return self._fold([(np.asarray(values[sp.name]).reshape(-1), self.offsets[sp.name], sp.role == pb.PARAMETER,
-                            sp.dtype) for sp in self.specs], score, scale, measure)
+        metas = [(self.offsets[sp.name], sp.role == pb.PARAMETER, sp.dtype) for sp in self.specs]
+        arrays = [np.asarray(values[sp.name]).reshape(-1) for sp in self.specs]
+        return self._fold(metas, [arrays], [score], [scale], measure)[0]
 
-    def _fold(self, parts: Sequence[tuple[np.ndarray, int, bool, int]], score: float, scale: float | None,
-              measure_norm: bool = True) -> float | None:
+    def _fold(self, metas: Sequence[tuple[int, bool, int]], pushes: Sequence[Sequence[np.ndarray]],
+              scores: Sequence[float], scales: Sequence[float | None], measure_norm: bool) -> list[float | None]:
+        """Fold pushes (each one array per part of `metas`: layout offset, role, dtype) in order,
+        part by part and chunk by chunk; in a chunk each push adds in turn, exactly the
+        operations of folding it alone. Returns each push's norm (None when not measured)."""
         first = self.count == 0
         if first:
-            self.a_ref = score
-        delta = score - self.a_ref
-        squares: list[float] = []
-        for v, off, parameter, dtype in parts:
-            s0 = self._s0(off, v.size, parameter, dtype)
-            s1 = self.s1[off:off + v.size] if self.s1 is not None and parameter else None
-            measure = parameter and scale is None and measure_norm
-            scaled = parameter and scale is not None
+            self.a_ref = scores[0]
+        deltas = [sc - self.a_ref for sc in scores]
+        squares: list[list[float]] = [[] for _ in pushes]
+        for j, (off, parameter, dtype) in enumerate(metas):
+            vs = [p[j] for p in pushes]
+            s0 = self._s0(off, vs[0].size, parameter, dtype)
+            s1 = self.s1[off:off + vs[0].size] if self.s1 is not None and parameter else None
+            measure = [parameter and sc is None and measure_norm for sc in scales]
+            scaled = [sc if parameter else None for sc in scales]
 
-            def fold_chunk(lo: int, hi: int, tmp: np.ndarray, v=v, s0=s0, s1=s1, measure=measure,
-                           scaled=scaled) -> float:
-                t = tmp[:hi - lo]
-                if scaled:  # clipped: g * scale in float64, then as below
-                    np.multiply(v[lo:hi], scale, out=t, dtype=np.float64)
-                    if first:
-                        np.copyto(s0[lo:hi], t)
-                        if s1 is not None:
-                            s1[lo:hi].fill(0.0)
-                        return 0.0
-                    np.add(s0[lo:hi], t, out=s0[lo:hi])
-                    if s1 is not None and delta != 0.0:
-                        np.multiply(t, delta, out=t)
-                        np.add(s1[lo:hi], t, out=s1[lo:hi])
-                    return 0.0
-                if first:
-                    np.copyto(s0[lo:hi], v[lo:hi])
-                    if s1 is not None:
-                        s1[lo:hi].fill(0.0)
-                else:
-                    np.add(s0[lo:hi], v[lo:hi], out=s0[lo:hi])
-                    if s1 is not None and delta != 0.0:
-                        # float64 product: a Python float times a float32 array stays float32 (NEP 50)
-                        np.multiply(v[lo:hi], delta, out=t, dtype=np.float64)
-                        np.add(s1[lo:hi], t, out=s1[lo:hi])
-                return _sum_sq(v[lo:hi], t) if measure else 0.0
+            def fold_chunk(lo: int, hi: int, tmp: np.ndarray, vs=vs, s0=s0, s1=s1, measure=measure,
+                           scaled=scaled) -> list[float]:
+                t, d0 = tmp[:hi - lo], s0[lo:hi]
+                d1 = s1[lo:hi] if s1 is not None else None
+                out = []
+                for i, v in enumerate(vs):
+                    c, delta, copy = v[lo:hi], deltas[i], first and i == 0
+                    if scaled[i] is not None:  # clipped: g * scale in float64, then as below
+                        np.multiply(c, scaled[i], out=t, dtype=np.float64)
+                        c = t
+                    if copy:
+                        np.copyto(d0, c)
+                        if d1 is not None:
+                            d1.fill(0.0)
+                    else:
+                        np.add(d0, c, out=d0)
+                        if d1 is not None and delta != 0.0:
+                            if c is t:
+                                np.multiply(t, delta, out=t)
+                            else:  # float64 product: a Python float times float32 stays float32 (NEP 50)
+                                np.multiply(c, delta, out=t, dtype=np.float64)
+                            np.add(d1, t, out=d1)
+                    out.append(_sum_sq(v[lo:hi], t) if measure[i] else 0.0)
+                return out
 
-            parts_sq = chunked(v.size, fold_chunk)
-            if measure:
-                squares.extend(parts_sq)
-        self.count += 1
-        if scale is not None or not measure_norm:
-            return None
-        return _norm_of(squares, [v for v, _, parameter, _ in parts if parameter])
+            for chunk in chunked(vs[0].size, fold_chunk):
+                for i, sq in enumerate(chunk):
+                    if measure[i]:
+                        squares[i].append(sq)
+        self.count += len(pushes)
+        return [_norm_of(squares[i], [a for a, m in zip(p, metas) if m[1]])
+                if measure_norm and scales[i] is None else None for i, p in enumerate(pushes)]
 
     def merged_into(self, alpha: float, beta: float, out: Mapping[str, np.ndarray]) -> None:
         """Write sum_i w_i g_i of every PARAMETER tensor into `out` (in out's dtype)."""
@@ -322,6 +375,23 @@ class RoundSums:
                     np.copyto(dst[i:j], t, casting="same_kind")
 
             parallel(s0.size, merge_range)
+
+    def merged_views(self, alpha: float, beta: float, dtypes: Mapping[str, np.dtype]) -> dict[str, np.ndarray] | None:
+        """sum_i w_i g_i as views of the sums, shaped like the tensors, when that is what
+        merged_into would write into arrays of these dtypes: the coefficient of S0 is exactly 1
+        and S1 plays no part (Baseline-sum), and every PARAMETER tensor is summed in `dtypes`.
+        Saves the step a pass over the model; None when a merge must be computed."""
+        if beta + alpha * (self.a_ref or 0.0) != 1.0 or (self.s1 is not None and alpha != 0.0):
+            return None
+        out = {}
+        for s in self.specs:
+            if s.role != pb.PARAMETER:
+                continue
+            view = self._s0(self.offsets[s.name], s.numel, True, s.dtype)
+            if view.dtype != dtypes[s.name]:
+                return None
+            out[s.name] = view.reshape(s.shape)
+        return out
 
     def merged(self, alpha: float, beta: float) -> dict[str, np.ndarray]:
         """sum_i w_i g_i for every PARAMETER tensor, as new float64 arrays (tests, tools)."""

@@ -182,3 +182,73 @@ def test_push_cancelled_during_a_threaded_fold_is_counted_once():
         v, _, snap = await asyncio.wait_for(core.pull(1), 10)
         assert v == 1 and np.frombuffer(snap, np.float32)[:4].tolist() == [-2.0] * 4  # not -3: folded twice
     asyncio.run(main())
+
+
+async def _ready(core: ParameterServerCore, workers: list[str]) -> None:
+    """Until each of these workers' pushes is all in and waits for its turn (a bounded wait for
+    the state the next step needs, not a timing assumption)."""
+    async def poll():
+        while not all(w in core.arrivals and core.arrivals[w].ready is not None for w in workers):
+            await asyncio.sleep(0)
+    await asyncio.wait_for(poll(), 5)
+
+
+@pytest.mark.parametrize("rule", ["sum", "r-weighted"])
+def test_pushes_in_before_a_turn_fold_together_as_one_by_one(rule):
+    """w1..w3 are all in while w0 has not pushed: when w0's turn comes they fold with it in one
+    pass (rlps_pushes_folded_together_total), and the weights, norms and round are those of the
+    four pushes folded one by one in index order (the same bytes)."""
+    rng = np.random.default_rng(7)
+    init = {"a": rng.standard_normal((300, 301)).astype(np.float32), "b": rng.standard_normal(7).astype(np.float32)}
+    g = [{k: rng.standard_normal(v.shape).astype(np.float32) for k, v in init.items()} for _ in range(4)]
+
+    async def run(together: bool):
+        settings = Settings(barrier_size=4, aggregator=rule, optimizer="adam", lr=0.01)
+        core = await started(settings, 4, init)
+        records = []
+        core.listeners.append(records.append)
+        push = [lambda i=i: core.push(header(f"w{i}", 0, g[i], reward=10.0 * i + 1), chunks(g[i], size=1 << 16))
+                for i in range(4)]
+        if together:
+            later = [asyncio.ensure_future(push[i]()) for i in (3, 1, 2)]
+            await _ready(core, ["w1", "w2", "w3"])
+            assert not any(t.done() for t in later) and not any(a.folded for a in core.arrivals.values())
+            acks = [await push[0]()] + list(await asyncio.gather(*later))
+        else:
+            acks = [await push[i]() for i in range(4)]
+        assert [a.duplicate for a in acks] == [False] * 4
+        v, _, snap = await asyncio.wait_for(core.pull(1), 5)
+        folded = core.metrics.registry.get_sample_value("rlps_pushes_folded_together_total")
+        return v, bytes(snap), [(w["id"], w["norm"], w["weight"]) for w in records[0].workers], folded
+
+    v1, w1, rec1, n1 = asyncio.run(run(True))
+    v0, w0, rec0, n0 = asyncio.run(run(False))
+    assert (v1, v0) == (1, 1) and (n1, n0) == (3, 0)
+    assert w1 == w0 and rec1 == rec0
+
+
+def test_push_folded_by_the_one_before_it_then_cancelled_counts_once():
+    """w1 is folded with w0's push; its own handler is cancelled before it answers: it is in
+    (the round closes with 1 + 1) and its retry is a duplicate."""
+    async def main():
+        core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, INIT)
+        g = {"a": np.ones(8, np.float32)}
+        task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g)))
+        await _ready(core, ["w1"])
+        a1, fold_together = core.arrivals["w1"], core._fold_together
+
+        def then_cancel(*args):  # w1's handler is cancelled right after w0's pass folded it
+            folded = fold_together(*args)
+            assert folded == [a1] and not task.done()
+            task.cancel()
+            return folded
+
+        core._fold_together = then_cancel
+        await core.push(header("w0", 0, g), chunks(g))
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert a1.folded
+        v, _, snap = await asyncio.wait_for(core.pull(1), 5)
+        assert v == 1 and np.frombuffer(snap, np.float32).tolist() == [-2.0] * 8
+        assert (await core.push(header("w1", 0, g), chunks(g))).duplicate
+    asyncio.run(main())

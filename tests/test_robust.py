@@ -327,6 +327,8 @@ def test_clip_norm_bounds_a_huge_push_and_keeps_the_weights_reproducible(make_se
     # without clipping the huge push takes over the model
     _, _, _, w3, rec3 = run(None)
     assert np.abs(w3["t0"]).min() > 1e29 and rec3["clipped"] == [] and not any(x["clipped"] for x in rec3["workers"])
+    # without clipping the norm is the check's (one pass in the push's precision, float64 for the overflow)
+    assert [x["norm"] for x in rec3["workers"]] == pytest.approx(norms, rel=1e-6)
 
 
 def test_clip_norm_keeps_adam_learning_after_a_huge_push(make_server):

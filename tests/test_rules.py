@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -175,7 +176,7 @@ def test_fold_measures_the_push_norm_and_clips_bit_identically(weighted, n):
     scale c equals folding c * g; a push that is not clipped folds exactly as before."""
     import math
 
-    from rlps.server.sums import clip_scale, push_norm
+    from rlps.server.sums import checked_norm, clip_scale, push_norm
     from rlps.wire import payload_views
 
     layout = [Spec("a", pb.FLOAT32, (n,)), Spec("h", pb.FLOAT16, (5,)), Spec("n", pb.FLOAT64, (3,), pb.STATISTIC)]
@@ -189,6 +190,7 @@ def test_fold_measures_the_push_norm_and_clips_bit_identically(weighted, n):
         payload = b"".join(bytes(v) for v in payload_views(layout, p))
         want = math.sqrt(math.fsum(float(x) ** 2 for k in ("a", "h") for x in p[k].astype(np.float64)))
         got = plain.fold_payload(payload, runs, 1.0 + i)
+        assert checked_norm(payload, runs) == got  # the check's norm: the same chunks, the same bits
         # measured while folding in the push's precision; push_norm (for clipping) in float64
         assert got == pytest.approx(want, rel=1e-6) and push_norm(payload, runs) == pytest.approx(want, rel=1e-12)
         exact = push_norm(payload, runs)
@@ -210,6 +212,60 @@ def test_fold_measures_the_push_norm_and_clips_bit_identically(weighted, n):
         loose.fold_payload(payload, runs, 1.0 + i, clip_scale(push_norm(payload, runs), 1e40))
     assert loose.s0.tobytes() == plain.s0.tobytes()
     assert not weighted or loose.s1.tobytes() == plain.s1.tobytes()
+
+
+@pytest.mark.parametrize("weighted,exact", [(False, False), (False, True), (True, True)])
+@pytest.mark.parametrize("split", [0, 2, 5])
+def test_fold_many_is_bit_identical_to_folding_one_by_one(weighted, exact, split):
+    """Folding pushes k at a time, block by block (a round's pushes that are in at one turn),
+    gives the very bytes of folding them one by one, whichever pushes came before."""
+    from rlps.wire import payload_views
+
+    n = 2 * 65536 + 123
+    layout = [Spec("a", pb.FLOAT32, (n,)), Spec("h", pb.FLOAT16, (7,)), Spec("d", pb.FLOAT64, (9,)),
+              Spec("n", pb.FLOAT64, (3,), pb.STATISTIC)]
+    rng = np.random.default_rng(split)
+    pushes = [b"".join(bytes(v) for v in payload_views(layout, {
+        s.name: (rng.standard_normal(s.shape) * 10 ** (i % 3)).astype(s.numpy_dtype) for s in layout}))
+        for i in range(6)]
+    scores = [float(x) for x in rng.standard_normal(6) * 100]
+    one, many = RoundSums(layout, weighted, exact), RoundSums(layout, weighted, exact)
+    runs = one.plan(layout)
+    for p, sc in zip(pushes, scores):
+        one.fold_payload(p, runs, sc, measure=False)
+    for p, sc in zip(pushes[:split], scores[:split]):  # the first `split` one by one, then the rest at once
+        many.fold_payload(p, runs, sc, measure=False)
+    many.fold_many(pushes[split:], runs, scores[split:])
+    assert many.count == one.count == 6 and many.a_ref == one.a_ref
+    assert many.s0.tobytes() == one.s0.tobytes() and many.s0_narrow.tobytes() == one.s0_narrow.tobytes()
+    assert not weighted or many.s1.tobytes() == one.s1.tobytes()
+    assert one.merged(0.3, 0.1)["a"].tobytes() == many.merged(0.3, 0.1)["a"].tobytes()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("where", ["a:first", "a:last", "h", "b", "n"])
+def test_checked_norm_refuses_any_non_finite_value(bad, where):
+    """The check that also measures the norm finds a NaN or inf in any tensor, dtype and chunk,
+    statistics included, and among finite values whose squares overflow (1e30 in float32)."""
+    from rlps.server.sums import checked_norm
+    from rlps.wire import payload_views
+
+    n = 3 * 65536 + 11
+    layout = [Spec("a", pb.FLOAT32, (n,)), Spec("h", pb.FLOAT16, (5,)), Spec("b", pb.BFLOAT16, (70000,)),
+              Spec("n", pb.FLOAT64, (3,), pb.STATISTIC)]
+    runs = RoundSums(layout, weighted=False).plan(layout)
+    rng = np.random.default_rng(3)
+    push = {s.name: rng.standard_normal(s.shape).astype(np.float32 if s.dtype == pb.BFLOAT16 else s.numpy_dtype)
+            for s in layout}
+    push["a"][n // 2] = 1e30
+
+    def payload(p):
+        return b"".join(bytes(v) for v in payload_views(layout, {**p, "b": torch.from_numpy(p["b"]).to(torch.bfloat16)}))
+
+    assert checked_norm(payload(push), runs) > 1e30
+    name, _, pos = where.partition(":")
+    push[name][-1 if pos == "last" else 0] = bad
+    assert checked_norm(payload(push), runs) is None
 
 
 @pytest.mark.parametrize("n", [9, 2 * 65536 + 5])
@@ -249,3 +305,26 @@ def test_unweighted_sums_add_float32_parameters_in_float32(n):
     # weighted rules ignore exact=False: S0 and S1 stay float64
     w = RoundSums(layout, weighted=True, exact=False)
     assert w.s0_narrow.size == 0 and w.s0.dtype == np.float64 and w.s0.size == n + 13
+
+
+def test_merged_views_are_the_sums_when_the_merge_is_the_identity():
+    """Baseline-sum's merge is S0 itself: the step reads views of the sums (the same bytes
+    merged_into writes) instead of a copy; any other coefficient, an S1 term or a tensor summed
+    in another dtype than its update buffer's needs the computed merge (None)."""
+    layout = [Spec("a", pb.FLOAT32, (3, 5)), Spec("d", pb.FLOAT64, (4,)), Spec("n", pb.FLOAT64, (2,), pb.STATISTIC)]
+    dtypes = {"a": np.dtype(np.float32), "d": np.dtype(np.float64)}
+    rng = np.random.default_rng(1)
+    sums = RoundSums(layout, weighted=False, exact=False)
+    for i in range(3):
+        sums.fold({s.name: rng.standard_normal(s.shape).astype(s.numpy_dtype) for s in layout}, float(i))
+    views = sums.merged_views(0.0, 1.0, dtypes)
+    want = {n: np.empty(s.shape, dtypes[n]) for n, s in (("a", layout[0]), ("d", layout[1]))}
+    sums.merged_into(0.0, 1.0, want)
+    assert views is not None and all(views[n].tobytes() == want[n].tobytes() and views[n].shape == want[n].shape
+                                     for n in want)
+    assert np.shares_memory(views["a"], sums.s0_narrow)
+    assert sums.merged_views(0.0, 1 / 3, dtypes) is None  # avg: a multiply
+    assert RoundSums(layout, weighted=False, exact=True).merged_views(0.0, 1.0, dtypes) is None  # float64 sums
+    weighted = RoundSums(layout, weighted=True)
+    weighted.fold({s.name: np.ones(s.shape, s.numpy_dtype) for s in layout}, 2.0)
+    assert weighted.merged_views(0.5, 0.0, {"a": np.dtype(np.float64), "d": np.dtype(np.float64)}) is None

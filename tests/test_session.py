@@ -445,3 +445,48 @@ def test_a_same_host_push_with_nan_is_refused_by_name_and_the_round_goes_on(make
     assert scrape(s)["rlps_shm_bytes_total{direction=push}"] > 0
     for k in init:
         assert w.tensors[k].tobytes() == want.tensors[k].tobytes()
+
+
+@pytest.mark.skipif(not shm.available(), reason="this machine has no writable /dev/shm")
+def test_same_host_pushes_in_before_a_turn_fold_together_and_a_nan_among_them_is_refused(make_server):
+    """w1..w3 push from shared memory before w0; w2's push has a NaN. w0's turn folds w1 with
+    it in one pass and stops at w2, which is refused by name at its own turn; w3 waits for w2's
+    good push and folds with it. The weights are those of the four good pushes folded one by
+    one in index order over TCP (the same bytes)."""
+    s = make_server(workers=4, aggregator="r-weighted", optimizer="sgd", lr=1.0)
+    init = model(sizes=((300, 300), (5,)))
+    cs = clients(s, 4, init, shm=True)
+    assert all(c.info.shm for c in cs)
+    rng = np.random.default_rng(5)
+    g = [{k: rng.standard_normal(v.shape).astype(np.float32) for k, v in init.items()} for _ in range(4)]
+    bad = {k: v.copy() for k, v in g[2].items()}
+    bad["t0"][299, 299] = np.nan
+
+    def ready(workers):  # a bounded wait for each push to be in and waiting for its turn
+        deadline = time.monotonic() + 10
+        while not s.call(lambda: all(w in s.core.arrivals and s.core.arrivals[w].ready is not None
+                                     for w in workers)):
+            assert time.monotonic() < deadline, f"pushes of {workers} not in"
+            time.sleep(0.01)
+
+    with ThreadPoolExecutor(3) as pool:
+        later = {i: pool.submit(cs[i].push, 0, bad if i == 2 else g[i], reward=float(i), loss=1.0) for i in (1, 2, 3)}
+        ready(["w1", "w2", "w3"])
+        cs[0].push(0, g[0], reward=0.0, loss=1.0)
+        assert later[1].result(10).round == 0
+        with pytest.raises(RlpsClientError) as e:
+            later[2].result(10)
+        assert e.value.reason == "non_finite" and "tensor 't0' has non-finite values" in e.value.details
+        assert not later[3].done()  # waits for w2, whose turn it still is
+        assert scrape(s)["rlps_pushes_folded_together_total"] == 1
+        w = cs[2].exchange(0, g[2], reward=2.0, loss=1.0)
+        later[3].result(10)
+    assert scrape(s)["rlps_pushes_folded_together_total"] == 2
+    ref = make_server(workers=4, aggregator="r-weighted", optimizer="sgd", lr=1.0)
+    rs = clients(ref, 4, init, shm=False)
+    for i, c in enumerate(rs):
+        c.push(0, g[i], reward=float(i), loss=1.0)
+    want = rs[0].pull(1)
+    assert scrape(ref)["rlps_pushes_folded_together_total"] == 0
+    for k in init:
+        assert w.tensors[k].tobytes() == want.tensors[k].tobytes()
