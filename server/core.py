@@ -54,7 +54,7 @@ import numpy as np
 from rlps import shm
 from rlps.server import errors
 from rlps.server.metrics import ServerMetrics
-from rlps.server.model import Model, as_numeric as _numeric
+from rlps.server.model import Model, as_numeric as _numeric, torch_threads
 from rlps.server.records import (Ack, Joined, RoundRecord, Status, WorkerStatus, WorkerWeight, check_metrics,
                                  mean_metrics)
 from rlps.server.released import Released
@@ -937,7 +937,8 @@ class ParameterServerCore:
             update = self.sums.merged_views(alpha, beta, {n: b.dtype for n, b in buffers.items()})
             if update is None:
                 self.sums.merged_into(alpha, beta, buffers)
-        self.model.step(self.sums.statistics(), self.kind, update)
+        with torch_threads(1 if self.model.nbytes < _INLINE_STEP_BYTES else None):
+            self.model.step(self.sums.statistics(), self.kind, update)
         self.model.release()
         if self.after_step is None:
             return None

@@ -8,7 +8,8 @@ that any number of pulls read them without touching the live tensors.
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+import contextlib
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -134,6 +135,22 @@ class Model:
         """Freeze the current tensors as the bytes every pull of this version reads."""
         assert self.specs is not None
         return self.store.write(self.version, self.specs, [wire_bytes(self.tensors[s.name]) for s in self.specs])
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to n for the block (None: unchanged). A small model's step
+    on one thread: with the other core busy (the workers), torch's two-thread team waits for
+    it, an SGD step of 750k parameters 3.7 ms against 0.79 on one thread (idle: 0.45 / 0.53)."""
+    if n is None or n == torch.get_num_threads():
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def warm_up(optimizer: str) -> None:

@@ -20,16 +20,16 @@ THREADS = max(1, min(4, os.cpu_count() or 1))
 _pool: ThreadPoolExecutor | None = None
 
 
-def ranges(n: int) -> list[tuple[int, int]]:
-    parts = THREADS if n >= PARALLEL_MIN else 1
+def ranges(n: int, min_n: int = PARALLEL_MIN) -> list[tuple[int, int]]:
+    parts = THREADS if n >= min_n else 1
     step = max(1, -(-n // parts))
     return [(i, min(n, i + step)) for i in range(0, n, step)] or [(0, 0)]
 
 
-def parallel(n: int, fn: Callable[[int, int], object]) -> list:
-    """fn(start, stop) over [0, n), in parallel ranges for large n; the results in order."""
+def parallel(n: int, fn: Callable[[int, int], object], min_n: int = PARALLEL_MIN) -> list:
+    """fn(start, stop) over [0, n), in parallel ranges from min_n elements; the results in order."""
     global _pool
-    parts = ranges(n)
+    parts = ranges(n, min_n)
     if len(parts) == 1:
         return [fn(*parts[0])]
     if _pool is None:
@@ -38,7 +38,9 @@ def parallel(n: int, fn: Callable[[int, int], object]) -> list:
 
 
 def copy_bytes(dst: memoryview, src: memoryview) -> None:
-    """dst[:] = src for two equally long byte views, on every core for large ones."""
+    """dst[:] = src for two equally long byte views, on every core from PARALLEL_MIN float32
+    elements' worth of bytes (8 MiB; a 3 MB copy split in two cost more in hand-offs than the
+    second core gave)."""
     d = np.frombuffer(dst, np.uint8)
     s = np.frombuffer(src, np.uint8)
-    parallel(len(s), lambda lo, hi: np.copyto(d[lo:hi], s[lo:hi]))
+    parallel(len(s), lambda lo, hi: np.copyto(d[lo:hi], s[lo:hi]), PARALLEL_MIN * 4)
