@@ -477,7 +477,7 @@ class ParameterServerCore:
             specs, payload, in_shm, _ = a.ready
             if in_shm:
                 try:
-                    a.norm = self._validate(specs, payload, self._runs(specs))
+                    _set_norm(a, self._validate(specs, payload, self._runs(specs)))
                 except errors.Refused:
                     if a is leader:
                         raise
@@ -535,7 +535,7 @@ class ParameterServerCore:
             else:
                 buffer = await self._stage(arrival)
                 payload = await self._receive(specs, data, header.total_bytes, buffer)
-                arrival.norm = await self._checked(specs, payload, self._runs(specs))
+                _set_norm(arrival, await self._checked(specs, payload, self._runs(specs)))
                 arrival.ready = (specs, payload, False, buffer)
                 await self._wait(arrival.turn)
                 work = (self._fold, specs, payload, arrival)
@@ -666,21 +666,24 @@ class ParameterServerCore:
             raise errors.InvalidUpdate(f"stream ended after {pos} of {total} bytes", "wrong_length")
         return view[:total]
 
-    async def _checked(self, specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float:
+    async def _checked(self, specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float | None:
         """Validate a streamed payload (`_validate`) and count its bytes."""
         norm = await self._offload(self._validate, specs, payload, runs)
         self.metrics.push_bytes.inc(len(payload))
         return norm
 
     @staticmethod
-    def _validate(specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float:
+    def _validate(specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float | None:
         """Every value finite, checked run by run on the native dtype (tensor by tensor only
-        to name the culprit). Returns the L2 norm of the PARAMETER values, measured in the
-        same pass; `runs` is the fold's plan (then the norm is the fold's), else the
-        payload's own runs (an INITIAL push: no norm wanted)."""
-        norm = checked_norm(payload, runs if runs is not None else plan(specs))
-        if norm is not None:
-            return norm
+        to name the culprit). `runs`: the fold's plan; then a small push's L2 norm (of its
+        PARAMETER values) is measured in the same pass and returned (None: the fold measures
+        it, see `_norm_in_check`). Without (an INITIAL push) nothing is measured."""
+        if runs is not None and _norm_in_check(memoryview(payload).nbytes):
+            norm = checked_norm(payload, runs)
+            if norm is not None:
+                return norm
+        elif all(all_finite(r.values(payload)) for r in (runs if runs is not None else plan(specs))):
+            return None
         values = split(specs, payload)
         bad = next(s for s in specs if not all_finite(_numeric(values[s.name], s)))
         raise errors.InvalidUpdate(f"tensor {bad.name!r} has non-finite values", "non_finite")
@@ -704,15 +707,18 @@ class ParameterServerCore:
             arrival.norm = push_norm(payload, runs)
             scale = clip_scale(arrival.norm, self.clip_norm)
             arrival.clipped = scale is not None
+        measure = scale is None and self.clip_norm is None and not _norm_in_check(memoryview(payload).nbytes)
         try:
-            out = self.sums.fold_payload(payload, runs, arrival.score, scale, measure=False)
+            out = self.sums.fold_payload(payload, runs, arrival.score, scale, measure=measure)
         except BufferTooLarge as e:  # more pushes than the buffer may hold: refuse this one
             raise errors.InvalidUpdate(str(e), "buffer_full") from None
         if isinstance(self.sums, RoundBuffer):
-            arrival.row = out[0]
+            arrival.row, out = out
+        if out is not None:
+            arrival.norm = out
 
     def _validate_and_fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
-        arrival.norm = self._validate(specs, payload, self._runs(specs))
+        _set_norm(arrival, self._validate(specs, payload, self._runs(specs)))
         self._fold(specs, payload, arrival)
         self._count_shm_push(specs)
 
@@ -1121,6 +1127,20 @@ class ParameterServerCore:
 #: A layout of nbytes holds about this many copies of the model: weights, float64 S0 and S1
 #: (2 x each), two released slots and at least two staging buffers.
 _COPIES_PER_MODEL = 9
+
+
+def _norm_in_check(nbytes: int) -> bool:
+    """Whether a push's norm is measured by its check (`checked_norm`, one sum of squares that
+    also validates it) or by its fold (squares of each block while it is in the cache, after a
+    plain-sum check). The first is faster for small pushes, whose bytes come cold from the
+    worker's core (3 MB: 1.9 against 3.0 ms for 8 pushes); from the models folded in threads
+    on, the plain sum's check on both cores is faster (400 MB: 15-24 against 27-32 ms)."""
+    return nbytes < _INLINE_STEP_BYTES
+
+
+def _set_norm(arrival: Arrival, norm: float | None) -> None:
+    if norm is not None:
+        arrival.norm = norm
 
 
 def _check_fits(specs: list[Spec]) -> None:

@@ -278,3 +278,19 @@ def test_a_small_models_step_runs_on_one_torch_thread_and_restores_the_count():
         assert asyncio.run(main()) == [1] and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("n", [1000, 1_200_000])  # measured by the check (small) or by the fold (4.8 MB)
+def test_the_round_records_each_pushs_norm_whichever_pass_measures_it(n):
+    async def main():
+        rng = np.random.default_rng(n)
+        init = {"a": np.zeros(n, np.float32)}
+        core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, init)
+        records = []
+        core.listeners.append(records.append)
+        g = [{"a": rng.standard_normal(n).astype(np.float32) * (i + 1)} for i in range(2)]
+        await asyncio.gather(*(core.push(header(f"w{i}", 0, g[i]), chunks(g[i], size=1 << 20)) for i in range(2)))
+        await asyncio.wait_for(core.pull(1), 10)
+        want = [float(np.sqrt(np.sum(x["a"].astype(np.float64) ** 2))) for x in g]
+        assert [w["norm"] for w in records[0].workers] == pytest.approx(want, rel=1e-5)
+    asyncio.run(main())
