@@ -462,7 +462,10 @@ class ParameterServerCore:
             a = self.round.arrivals.get(m.worker_id)
             if a is None and self.round.timed_out:
                 continue  # not waited for: the turns skip it too
-            if a is None or a.folded or a.ready is None or self._runs(a.ready[0]) is not runs:
+            # A push whose turn is set already is its own handler's to fold (an inactive
+            # leader's turn can come with the next one's): taking it too would fold it twice.
+            if (a is None or a.folded or a.ready is None or a.turn.is_set()
+                    or self._runs(a.ready[0]) is not runs):
                 break
             out.append(a)
         return out
