@@ -254,8 +254,6 @@ SHM_LEFT: list[int] = []  # segments removed after each rlps cell that left some
 def remove_shm_left_by(pids: set[int]) -> list[str]:
     """Unlink rlps shared-memory segments (rlps-<kind>-<host>-<pid>-<hex>) whose owner is one of
     our processes and has exited; returns their names (a clean shutdown leaves none)."""
-    import re
-
     left = []
     try:
         names = os.listdir(SHM_DIR)

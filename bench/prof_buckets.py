@@ -20,7 +20,7 @@ SERVER = [
     ("idle: event loop in epoll_wait", r"^main\|.*EpollSelector\.select \(selectors\.py:\d+\)(;select_epoll.*|;epoll_wait.*)?$"),
     ("gRPC poller thread (C-core, GIL released)", r"^poller\|"),
     ("fold into float64 sums", r"RoundSums\.fold|core\.py:277\)"),
-    ("finiteness check (isfinite)", r"core\.py:34[89]\)"),
+    ("push check (finite; the norm below 4 MiB)", r"checked_norm|ParameterServerCore\._validate \("),
     ("snapshot / release", r"Model\.release|wire_bytes"),
     ("merge + optimizer step (torch)", r"Model\.step|RoundSums\.merged|core\.py:420\)|optim"),
     ("_my_turn checks", r"_my_turn"),
