@@ -32,7 +32,7 @@ from typing import Callable, Mapping, Sequence, TypeVar
 
 import numpy as np
 
-from rlps.parallel import parallel
+from rlps.parallel import PARALLEL_MIN, parallel
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
@@ -62,13 +62,16 @@ def all_finite(a: np.ndarray) -> bool:
     if flat.size == 0 or flat.dtype.kind != "f":
         return True
     acc = np.float32 if flat.dtype.itemsize < 4 else None  # float16 sums overflow at 65504
+    # float32/64 below the size split across cores: the sum of squares (vecdot, ~1.5x the speed
+    # of a pairwise sum on data not in the cache; squares overflow sooner, which only sends more
+    # arrays to the blocks). Larger arrays: the plain sum on every core, faster there (400 MB:
+    # 15-24 against 27-32 ms).
+    squares = acc is None and flat.size < PARALLEL_MIN
 
     @np.errstate(over="ignore", invalid="ignore")
     def check(lo: int, hi: int) -> bool:
         part = flat[lo:hi]
-        # float32/64: the sum of squares (vecdot: ~2x the speed of a pairwise sum on data not in
-        # the cache; squares overflow sooner, which only sends more arrays to the blocks)
-        total = np.vecdot(part, part) if acc is None else np.add.reduce(part, dtype=acc)
+        total = np.vecdot(part, part) if squares else np.add.reduce(part, dtype=acc)
         if np.isfinite(total):
             return True
         return all(np.isfinite(part[i:i + BLOCK]).all() for i in range(0, hi - lo, BLOCK))
