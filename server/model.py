@@ -13,6 +13,8 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
+from torch.optim.adam import adam as _adam
+from torch.optim.sgd import sgd as _sgd
 
 from rlps.server.released import Released, ReleasedStore
 from rlps.server.sums import all_finite, as_numeric  # noqa: F401 (as_numeric re-exported)
@@ -120,10 +122,7 @@ class Model:
             if bad:
                 raise FloatingPointError(f"merged update of {', '.join(bad)} is not finite in its dtype")
             if kind == "gradient":
-                for spec, t in self.parameters():
-                    t.grad = update[spec.name]
-                self.optimizer.step()
-                self.optimizer.zero_grad(set_to_none=True)
+                optimizer_step(self.optimizer, [update[s.name] for s, _ in self.parameters()])
             else:
                 for spec, t in self.parameters():
                     t.copy_(update[spec.name])
@@ -135,6 +134,41 @@ class Model:
         """Freeze the current tensors as the bytes every pull of this version reads."""
         assert self.specs is not None
         return self.store.write(self.version, self.specs, [wire_bytes(self.tensors[s.name]) for s in self.specs])
+
+
+def optimizer_step(optimizer: torch.optim.Optimizer, grads: Sequence[torch.Tensor]) -> None:
+    """One step of `optimizer` (one param group) on `grads`, in the group's order.
+
+    Once the state exists, torch's functional Adam or SGD is called with exactly the
+    arguments Optimizer.step would pass, so the bits are the same (tests/test_model.py
+    checks that against optimizer.step); what is skipped is the wrapper around it (profiler
+    hooks, the grad-mode switch, rebuilding the lists from .grad): on the paper's 9k network
+    a fused Adam step costs 32 us this way against 93 us through optimizer.step() with the
+    zero_grad after it, on every round's critical path. The first step (lazy state),
+    amsgrad, momentum and anything else take optimizer.step()."""
+    (group,) = optimizer.param_groups
+    params = group["params"]
+    if type(optimizer) is torch.optim.Adam and not group["amsgrad"]:
+        states = [optimizer.state.get(p) for p in params]
+        if all(states):
+            beta1, beta2 = group["betas"]
+            _adam(params, list(grads), [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states], [],
+                  [st["step"] for st in states], amsgrad=False, has_complex=False, beta1=beta1, beta2=beta2,
+                  lr=group["lr"], weight_decay=group["weight_decay"], eps=group["eps"], maximize=group["maximize"],
+                  foreach=group["foreach"], capturable=group["capturable"], differentiable=group["differentiable"],
+                  fused=group["fused"], grad_scale=None, found_inf=None,
+                  decoupled_weight_decay=group["decoupled_weight_decay"])
+            return
+    if type(optimizer) is torch.optim.SGD and group["momentum"] == 0:
+        _sgd(params, list(grads), [None] * len(params), weight_decay=group["weight_decay"], momentum=0.0,
+             lr=group["lr"], dampening=group["dampening"], nesterov=group["nesterov"], maximize=group["maximize"],
+             has_sparse_grad=False, foreach=group["foreach"], fused=group["fused"], grad_scale=None, found_inf=None)
+        return
+    for p, g in zip(params, grads):
+        p.grad = g
+    optimizer.step()
+    for p in params:
+        p.grad = None
 
 
 @contextlib.contextmanager

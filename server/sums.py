@@ -26,6 +26,7 @@ sums are bit-for-bit those of one plain loop.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence, TypeVar
@@ -67,16 +68,18 @@ def all_finite(a: np.ndarray) -> bool:
     # arrays to the blocks). Larger arrays: the plain sum on every core, faster there (400 MB:
     # 15-24 against 27-32 ms).
     squares = acc is None and flat.size < PARALLEL_MIN
+    if squares:  # one range: no split to arrange (a 9k array: 3 us against 10)
+        return _finite_range(flat, acc, squares, 0, flat.size)
+    return all(parallel(flat.size, functools.partial(_finite_range, flat, acc, squares)))
 
-    @np.errstate(over="ignore", invalid="ignore")
-    def check(lo: int, hi: int) -> bool:
-        part = flat[lo:hi]
-        total = np.vecdot(part, part) if squares else np.add.reduce(part, dtype=acc)
-        if np.isfinite(total):
-            return True
-        return all(np.isfinite(part[i:i + BLOCK]).all() for i in range(0, hi - lo, BLOCK))
 
-    return all(parallel(flat.size, check))
+@np.errstate(over="ignore", invalid="ignore")
+def _finite_range(flat: np.ndarray, acc, squares: bool, lo: int, hi: int) -> bool:
+    part = flat[lo:hi]
+    total = np.vecdot(part, part) if squares else np.add.reduce(part, dtype=acc)
+    if np.isfinite(total):
+        return True
+    return all(np.isfinite(part[i:i + BLOCK]).all() for i in range(0, hi - lo, BLOCK))
 
 
 def chunked(n: int, fn: Callable[[int, int, np.ndarray], T]) -> list[T]:

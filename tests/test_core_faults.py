@@ -254,20 +254,23 @@ def test_push_folded_by_the_one_before_it_then_cancelled_counts_once():
     asyncio.run(main())
 
 
-def test_a_small_models_step_runs_on_one_torch_thread_and_restores_the_count():
+def test_a_small_models_step_runs_on_one_torch_thread_and_restores_the_count(monkeypatch):
     """A model folded on the event loop steps with one torch thread (a two-thread team waits for
     the core the workers hold); the process's thread count is unchanged afterwards."""
     import torch
 
+    from rlps.server import model
+
+    seen, step = [], model.optimizer_step
+
+    def counting_step(*a, **kw):
+        seen.append(torch.get_num_threads())
+        return step(*a, **kw)
+
+    monkeypatch.setattr(model, "optimizer_step", counting_step)
+
     async def main():
         core = await started(Settings(barrier_size=1, aggregator="sum", optimizer="sgd", lr=1.0), 1, INIT)
-        seen, step = [], core.model.optimizer.step
-
-        def counting_step(*a, **kw):
-            seen.append(torch.get_num_threads())
-            return step(*a, **kw)
-
-        core.model.optimizer.step = counting_step
         await core.push(header("w0", 0, INIT), chunks(INIT))
         await asyncio.wait_for(core.pull(1), 5)
         return seen

@@ -29,7 +29,7 @@ from rlps.channel import MAX_MESSAGE_BYTES
 from rlps.client import RlpsClientError
 from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.core import Settings
-from rlps.session import FRAME, LocalSession, Session, TcpSession, frame
+from rlps.session import FRAME, LocalSession, Session, TcpSession, Watchdog, frame
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import data_header
 
@@ -401,9 +401,9 @@ def test_a_refusal_that_ends_the_socket_session_raises_like_the_failed_call(kind
     with server(workers=1, token="s3cret") as h:
         init, c = one(h, kind, token="s3cret")
         if kind == "unix":
-            s = LocalSession(c._session_socket, "wrong", 10)
+            s = LocalSession(c._session_socket, "wrong", 10, Watchdog())
         else:
-            s = TcpSession("127.0.0.1", c._session_port, "wrong", 10)
+            s = TcpSession("127.0.0.1", c._session_port, "wrong", 10, Watchdog())
         with pytest.raises(grpc.RpcError) as e:
             s.recv()
         assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
@@ -529,3 +529,35 @@ def test_the_tcp_session_host_is_read_from_the_grpc_target(target, host):
     from rlps.session import tcp_host
 
     assert tcp_host(target) == host
+
+
+@pytest.mark.parametrize("op", ["recv", "send"])
+def test_a_peer_that_stops_answering_or_reading_ends_the_operation_at_its_deadline(op):
+    """The session socket blocks (no per-call timeout); the watchdog shuts it down at the
+    operation's deadline, so a read with no answer and a write into full socket buffers both
+    end with DEADLINE_EXCEEDED, and the session is closed (the next operation opens a new one)."""
+    listener = socket.create_server(("127.0.0.1", 0))  # bound before use: no free-port race
+    accepted = []
+    t = threading.Thread(target=lambda: accepted.append(listener.accept()[0]), daemon=True)
+    t.start()
+    s = TcpSession("127.0.0.1", listener.getsockname()[1], None, 5, Watchdog())
+    t.join(10)
+    try:
+        assert s._sock.gettimeout() is None
+        s.arm(0.4)
+        t0 = time.monotonic()
+        with pytest.raises(grpc.RpcError) as e:
+            if op == "recv":
+                s.recv()  # the peer never answers
+            else:
+                s.send(memoryview(bytearray(256 << 20)))  # the peer never reads: buffers fill, sendmsg blocks
+        took = time.monotonic() - t0
+        s.disarm()
+        assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert 0.35 <= took < 5
+        assert s.closed
+    finally:
+        s.close()
+        listener.close()
+        for c in accepted:
+            c.close()

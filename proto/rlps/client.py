@@ -264,17 +264,17 @@ class ParameterServerClient:
         if not self.use_session:
             return None
         if self._session is None or self._session.closed:
-            self._session = self._socket_session()
+            if self._watchdog is None:
+                self._watchdog = Watchdog()
+            self._session = self._socket_session(self._watchdog)
             if self._session is None:
-                if self._watchdog is None:
-                    self._watchdog = Watchdog()
                 self._session = Session(self._channel, self._metadata, self._watchdog)
         return self._session
 
-    def _socket_session(self) -> SocketSession | None:
+    def _socket_session(self, watchdog: Watchdog) -> SocketSession | None:
         if self.use_local_session and self._shm_ok and self._session_socket:
             try:
-                return LocalSession(self._session_socket, self._token, self.timeout)
+                return LocalSession(self._session_socket, self._token, self.timeout, watchdog)
             except OSError as e:  # another mount namespace, a server gone: the next way serves
                 log.info("local session %s unavailable (%s)", self._session_socket, e)
                 self._session_socket = ""  # until a Join offers one again
@@ -283,7 +283,7 @@ class ParameterServerClient:
             try:
                 # Connecting is quick or hopeless (a port not published, a firewall dropping SYNs):
                 # a short limit, so that a worker behind one falls back in seconds, not minutes.
-                return TcpSession(host, self._session_port, self._token, min(self.timeout, 5.0))
+                return TcpSession(host, self._session_port, self._token, min(self.timeout, 5.0), watchdog)
             except OSError as e:
                 log.info("session port %s:%d unavailable (%s): using the Session call", host, self._session_port, e)
                 self._session_port = 0  # until a Join offers it again

@@ -87,7 +87,8 @@ def _cancelled() -> _Failed:
 
 
 class Watchdog:
-    """Cancels the armed call when its deadline passes; one thread per client.
+    """Cancels the armed call (a gRPC Session call, or a socket session, which shuts its
+    socket down) when its deadline passes; one thread per client.
 
     Arming costs a lock and, only when the thread would otherwise wake too late,
     a notify: no thread is created per operation and nothing polls."""
@@ -120,8 +121,9 @@ class Watchdog:
                     continue
                 now = time.monotonic()
                 if now >= self._deadline:
-                    self._call.cancel()
-                    self._call, self.fired = None, True
+                    # fired first: the woken reader must see that the deadline, not a cancel, ended it
+                    call, self._call, self.fired = self._call, None, True
+                    call.cancel()
                     continue
                 self._wake_at = self._deadline
                 self._cv.wait(self._deadline - now)
@@ -230,49 +232,49 @@ def tcp_host(target: str) -> str | None:
 class SocketSession:
     """One session on one of the server's plain sockets, with the interface of Session.
 
-    The calling thread writes and reads the socket itself under the operation's deadline."""
+    The calling thread writes and reads the socket itself. The socket blocks; the client's
+    watchdog shuts it down when an operation's deadline passes (a blocked read or write
+    returns and the operation fails with DEADLINE_EXCEEDED). Per-call socket timeouts would
+    cost an ioctl and a poll around every read and write, each a release of the GIL that
+    other client threads of the process then wait behind (8 client threads at the barrier:
+    the last of them held the new weights 0.1-0.3 ms later)."""
 
-    def __init__(self, sock: socket.socket, token: str | None):
+    def __init__(self, sock: socket.socket, token: str | None, watchdog: Watchdog):
         """`sock`: connected, with the connect timeout set; this sends the token frame."""
         self._sock = sock
         try:
             self._sock.sendall(frame((token or "").encode()))
+            self._sock.settimeout(None)
         except OSError:
             self._sock.close()
             raise
         self._decode = chunk_decoder(pb.SessionResponse)
-        self._deadline: float | None = None
+        self._watchdog = watchdog
         self._cancelled = False
         self.closed = False
 
     def arm(self, seconds: float) -> None:
-        self._deadline = time.monotonic() + seconds
+        """Start an operation's deadline: the watchdog shuts the socket down when it passes."""
+        self._watchdog.arm(self, seconds)
 
     def disarm(self) -> None:
-        self._deadline = None
-
-    def _timeout(self) -> float | None:
-        if self._deadline is None:
-            return None
-        left = self._deadline - time.monotonic()
-        if left <= 0:
+        self._watchdog.disarm()
+        if self._watchdog.fired:  # it fired as the operation ended: the socket is shut down
             self.close()
-            raise _expired()
-        return left
 
     def _broken(self) -> grpc.RpcError:
-        """The error of a socket that failed: CANCELLED when this client cancelled or closed it
-        (from another thread, say), as a cancelled gRPC call; else UNAVAILABLE (retried)."""
-        ours = self._cancelled or self.closed
+        """The error of a socket that failed: DEADLINE_EXCEEDED when the watchdog shut it down,
+        CANCELLED when this client cancelled or closed it (from another thread, say), as a
+        cancelled gRPC call; else UNAVAILABLE (retried)."""
+        expired, ours = self._watchdog.fired, self._cancelled or self.closed
         self.close()
-        return _cancelled() if ours else _ended()
+        return _expired() if expired else _cancelled() if ours else _ended()
 
     def send(self, *messages) -> None:
         """Frames for the messages; a data chunk (bytes, memoryview) goes out without a copy."""
         parts = _parts(messages)
         try:
             while parts:
-                self._sock.settimeout(self._timeout())
                 sent = self._sock.sendmsg(parts[:512])  # IOV_MAX is 1024 on Linux
                 while sent:
                     n = len(parts[0])
@@ -282,9 +284,6 @@ class SocketSession:
                     else:
                         parts[0] = memoryview(parts[0])[sent:]
                         sent = 0
-        except socket.timeout:
-            self.close()
-            raise _expired() from None
         except OSError:
             raise self._broken() from None
 
@@ -292,11 +291,7 @@ class SocketSession:
         got, n = 0, len(view)
         while got < n:
             try:
-                self._sock.settimeout(self._timeout())
                 k = self._sock.recv_into(view[got:])
-            except socket.timeout:
-                self.close()
-                raise _expired() from None
             except OSError:
                 raise self._broken() from None
             if k == 0:
@@ -345,7 +340,8 @@ class SocketSession:
         return size
 
     def cancel(self) -> None:
-        """From any thread: a blocked recv returns at once (CANCELLED)."""
+        """From any thread: a blocked recv returns at once (CANCELLED, or DEADLINE_EXCEEDED
+        when the watchdog calls this at the deadline)."""
         self._cancelled = True
         try:
             self._sock.shutdown(socket.SHUT_RDWR)
@@ -365,7 +361,7 @@ class SocketSession:
 class LocalSession(SocketSession):
     """The server's local Unix socket (JoinResponse.session_socket): same host only."""
 
-    def __init__(self, path: str, token: str | None, connect_timeout: float):
+    def __init__(self, path: str, token: str | None, connect_timeout: float, watchdog: Watchdog):
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             sock.settimeout(connect_timeout)
@@ -379,18 +375,18 @@ class LocalSession(SocketSession):
         except OSError:
             sock.close()
             raise
-        super().__init__(sock, token)
+        super().__init__(sock, token, watchdog)
 
 
 class TcpSession(SocketSession):
     """The server's session port (JoinResponse.session_port), on the host the channel dials
     (each of its addresses in turn, as gRPC tries them)."""
 
-    def __init__(self, host: str, port: int, token: str | None, connect_timeout: float):
+    def __init__(self, host: str, port: int, token: str | None, connect_timeout: float, watchdog: Watchdog):
         sock = socket.create_connection((host, port), timeout=connect_timeout)
         try:
             tune_session_socket(sock)
         except OSError:
             sock.close()
             raise
-        super().__init__(sock, token)
+        super().__init__(sock, token, watchdog)
