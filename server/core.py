@@ -222,6 +222,14 @@ class Arrival:
     staleness: int = 0
 
 
+@dataclass(eq=False)
+class _Waiter:
+    """A wait for a release whose caller can answer at the release itself."""
+    min_version: int
+    at_release: Callable[[Released], Callable[[], None] | None]
+    answered: bool = False
+
+
 @dataclass
 class Round:
     """The open round: replaced whole when it closes, so nothing is reset by hand."""
@@ -264,6 +272,7 @@ class ParameterServerCore:
         self._last_layout: tuple[list, list[Spec]] | None = None
         self._plans: dict[tuple, list] = {}
         self._release_event = asyncio.Event()
+        self._waiters: dict[_Waiter, None] = {}  # waits with an at_release, in arrival order
         self._start = time.monotonic()
         self.round = Round(opened=self._start)
         self.rounds_completed = 0
@@ -328,19 +337,38 @@ class ParameterServerCore:
         self._close_soon()
 
     # -------------------------------------------------------------------- pulls
-    async def released_version(self, min_version: int, worker_id: str = "") -> Released:
+    async def released_version(self, min_version: int, worker_id: str = "",
+                               at_release: Callable[[Released], Callable[[], None] | None] | None = None
+                               ) -> Released:
         """Wait until a version >= min_version is released; return the latest.
 
         An unknown (non-empty) worker id is refused: after a server restart the
         version a worker waits for may never come, so it must join again.
+
+        `at_release(released)`, if given and the wait is not over at once, is called at the
+        release itself, before any waiter wakes: a session that can answer there and then
+        returns the write to do (the answers of a round then go out one after another at the
+        release, not one per waking task); the wait still returns the version afterwards.
         """
         if worker_id:
             self._member(worker_id)
-        while not (self.model.initialized and self.model.version >= min_version and not self.round.closing):
-            await self._release_event.wait()
+        waiter = None
+        try:
+            while not self._released_for(min_version):
+                if at_release is not None and waiter is None:
+                    waiter = _Waiter(min_version, at_release)
+                    self._waiters[waiter] = None
+                await self._release_event.wait()
+        finally:
+            if waiter is not None:
+                self._waiters.pop(waiter, None)
         released = self.model.released
-        self.metrics.pull_bytes.inc(len(released.view))
+        if waiter is None or not waiter.answered:
+            self.metrics.pull_bytes.inc(len(released.view))
         return released
+
+    def _released_for(self, min_version: int) -> bool:
+        return self.model.initialized and self.model.version >= min_version and not self.round.closing
 
     async def pull(self, min_version: int, worker_id: str = "") -> tuple[int, list[Spec], memoryview]:
         """released_version as (version, specs, bytes) for callers that read at once."""
@@ -348,6 +376,18 @@ class ParameterServerCore:
         return r.version, r.specs, r.view
 
     def _announce_release(self) -> None:
+        """Answer the waiters that can answer now (`released_version`'s at_release), then wake all."""
+        released = self.model.released
+        for waiter in [w for w in self._waiters if self._released_for(w.min_version)]:
+            del self._waiters[waiter]
+            try:
+                send = waiter.at_release(released)
+                if send is not None:
+                    waiter.answered = True
+                    self.metrics.pull_bytes.inc(len(released.view))  # counted before it is sent
+                    send()
+            except Exception:  # never stop a release over one answer
+                log.exception("answering a waiter at the release failed")
         event, self._release_event = self._release_event, asyncio.Event()
         event.set()
 
@@ -926,16 +966,17 @@ class ParameterServerCore:
         self.sums.reset()
         self.rounds_completed, self.env_steps = self.counters_after_step
         self._update_active_gauge()
-        self._announce_release()
-        if post is not None:
-            task = asyncio.ensure_future(asyncio.to_thread(_after_release, post, self.model.version))
-            self._background.add(task)
-            task.add_done_callback(self._background.discard)
+        # The listeners (round log, TensorBoard) have the round before any worker has its answer.
         for listener in self.listeners:
             try:
                 listener(record)
             except Exception:  # a broken listener must not stop training
                 log.exception("round listener failed")
+        self._announce_release()
+        if post is not None:
+            task = asyncio.ensure_future(asyncio.to_thread(_after_release, post, self.model.version))
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
 
     def _step(self, alpha: float, beta: float, rows: list[int]):
         update = None

@@ -13,7 +13,7 @@ import asyncio
 import functools
 import time
 from dataclasses import asdict
-from typing import AsyncIterator
+from typing import AsyncIterator, Callable, Protocol
 
 import grpc
 
@@ -25,6 +25,17 @@ from rlps.server.released import Released
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, Encoded, chunk_data, chunk_decoder, encode_chunk
+
+
+
+class DirectWriter(Protocol):
+    """A socket session's synchronous write side (server/socket_sessions.FrameReader)."""
+
+    def writable_now(self) -> bool:
+        """True if an answer written now goes to the socket without waiting."""
+
+    def write_now(self, item: Encoded) -> None:
+        """Write one answer now (only after writable_now())."""
 
 
 SERVICE_PREFIX = "/rlps.v1.ParameterServer/"
@@ -198,25 +209,9 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
 
     async def _weights(self, released: Released, request: pb.PullRequest, wrap, key: bytes) -> AsyncIterator:
         """A released version as a header plus data chunks, or one message naming its
-        shared-memory slot (worker negotiated shared memory) or carrying it inline.
-
-        `wrap(header)` is the message around the header; `key` names that wrapping.
-        Every worker of a version gets the same header, so it is serialized once."""
-        ref = released.shm_ref() if request.shm and self.core.uses_shm(request.worker_id) else None
-        mode = "shm" if ref else "inline" if request.inline and len(released.view) <= INLINE_LIMIT else "stream"
-        if ref is not None:
-            self.metrics.shm_bytes.labels("pull").inc(ref.length)
-        encoded = released.encoded.get((mode, key))
-        if encoded is None:
-            header = pb.PullHeader(version=released.version, tensors=released.tensor_protos(),
-                                   total_bytes=len(released.view))
-            if ref is not None:
-                header.shm.CopyFrom(ref)
-            elif mode == "inline":
-                header.data = released.inline()
-            encoded = Encoded(wrap(header).SerializeToString())
-            if len(released.encoded) < 8:
-                released.encoded[mode, key] = encoded
+        shared-memory slot (worker negotiated shared memory) or carrying it inline."""
+        encoded, mode = self._header(released, request, wrap, key)
+        self._count_shm(mode, released)
         yield encoded
         if mode != "stream":
             return
@@ -231,6 +226,31 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             if slot:
                 self._streaming.release()
 
+    def _header(self, released: Released, request: pb.PullRequest, wrap, key: bytes) -> tuple[Encoded, str]:
+        """The first message of a pull and how the bytes travel: "shm", "inline" (the whole
+        answer is this message) or "stream" (data chunks follow).
+
+        `wrap(header)` is the message around the header; `key` names that wrapping.
+        Every worker of a version gets the same header, so it is serialized once."""
+        ref = released.shm_ref() if request.shm and self.core.uses_shm(request.worker_id) else None
+        mode = "shm" if ref else "inline" if request.inline and len(released.view) <= INLINE_LIMIT else "stream"
+        encoded = released.encoded.get((mode, key))
+        if encoded is None:
+            header = pb.PullHeader(version=released.version, tensors=released.tensor_protos(),
+                                   total_bytes=len(released.view))
+            if ref is not None:
+                header.shm.CopyFrom(ref)
+            elif mode == "inline":
+                header.data = released.inline()
+            encoded = Encoded(wrap(header).SerializeToString())
+            if len(released.encoded) < 8:
+                released.encoded[mode, key] = encoded
+        return encoded, mode
+
+    def _count_shm(self, mode: str, released: Released) -> None:
+        if mode == "shm":
+            self.metrics.shm_bytes.labels("pull").inc(len(released.view))
+
     async def _stream_slot(self) -> bool:
         """Wait for one of the PULL_STREAMS turns to stream. A worker that stops reading
         holds its turn until its deadline or keepalive ends the call; so that such
@@ -243,12 +263,14 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             return False
 
     # ------------------------------------------------------------------ session
-    async def Session(self, request_iterator: AsyncIterator, context) -> AsyncIterator:
+    async def Session(self, request_iterator: AsyncIterator, context,
+                      direct: DirectWriter | None = None) -> AsyncIterator:
         """One worker's long-lived stream: pushes, pulls and exchanges, answered in order.
 
         A refused operation is answered with a SessionError and the stream goes on;
         a broken stream (a push cut off or stalled) raises, and the interceptor ends
-        the call with the refusal's status."""
+        the call with the refusal's status. `direct`: a socket session's write side, for
+        answers written at the release itself (`_session_pull`)."""
         stream = request_iterator.__aiter__()
         self.metrics.sessions_open.inc()
         try:
@@ -279,10 +301,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                         key = b"exchanged" + answer.ack.SerializeToString()
                     else:
                         wrap, key = _weights_message, b"weights"
-                    async for item in self._session_pull(pull, wrap, key):
+                    async for item in self._session_pull(pull, wrap, key, direct):
                         yield item
                 elif kind == "pull":
-                    async for item in self._session_pull(msg.pull):
+                    async for item in self._session_pull(msg.pull, direct=direct):
                         yield item
                 else:
                     e = errors.InvalidUpdate("a session message must be push, pull or exchange", "invalid")
@@ -327,20 +349,42 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             pass
         return answer
 
-    async def _session_pull(self, request: pb.PullRequest, wrap=None, key: bytes = b"weights") -> AsyncIterator:
+    async def _session_pull(self, request: pb.PullRequest, wrap=None, key: bytes = b"weights",
+                            direct: DirectWriter | None = None) -> AsyncIterator:
+        """A pull inside a session. With `direct` (a socket session's), an answer that is one
+        message (shared memory, inline) is written at the release itself, right after the
+        answers of the workers that waited before this one, and nothing is yielded: the
+        round's k answers go out back to back instead of one per waking task."""
         t0, code = time.monotonic(), grpc.StatusCode.OK
+        wrap = wrap or _weights_message
+        answered = False
+
+        def at_release(released: Released) -> Callable[[], None] | None:
+            nonlocal answered
+            encoded, mode = self._header(released, request, wrap, key)
+            if mode == "stream" or not direct.writable_now():
+                return None  # answered when this task wakes
+            answered = True
+            self._count_shm(mode, released)  # counted before the worker can read its answer
+            self.calls.count("PullWeights", code, t0)
+            return functools.partial(direct.write_now, encoded)
+
         try:
             try:
-                released = await self.core.released_version(request.min_version, request.worker_id)
+                released = await self.core.released_version(request.min_version, request.worker_id,
+                                                            at_release if direct else None)
             except errors.Refused as e:
                 code = status_of(e)
                 self.calls.reject(e.reason)
                 yield session_error(e)
                 return
-            async for item in self._weights(released, request, wrap or _weights_message, key):
+            if answered:
+                return
+            async for item in self._weights(released, request, wrap, key):
                 yield item
         finally:
-            self.calls.count("PullWeights", code, t0)
+            if not answered:
+                self.calls.count("PullWeights", code, t0)
 
 
 def _pull_chunk(header: pb.PullHeader) -> pb.PullChunk:

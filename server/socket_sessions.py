@@ -213,16 +213,30 @@ class FrameReader(asyncio.BufferedProtocol):
         return data
 
     # ----------------------------------------------------------------- write
+    def writable_now(self) -> bool:
+        """An answer written now goes to the socket at once: the worker is there and reads."""
+        return self._writable.is_set() and not self.lost.is_set()
+
+    def write_now(self, item) -> None:
+        """One answer as a frame, without waiting (write() waits for the socket after it). A
+        frame that fails halfway would leave the stream unreadable: the connection is dropped
+        (the worker's retry opens a new one)."""
+        try:
+            if isinstance(item, memoryview):
+                self.transport.write(data_prefix(len(item)))
+                self.transport.write(item)
+            else:
+                self.transport.write(frame(encode_chunk(item)))
+        except BaseException:
+            self.transport.abort()
+            raise
+
     async def write(self, item) -> None:
         """One Session answer as a frame; a data chunk's bytes are handed to the socket as they
         are (what it cannot take at once is buffered, so the slot may be reused after)."""
         if self._end is not None and self.lost.is_set():
             raise ConnectionError("the worker closed the session")
-        if isinstance(item, memoryview):
-            self.transport.write(data_prefix(len(item)))
-            self.transport.write(item)
-        else:
-            self.transport.write(frame(encode_chunk(item)))
+        self.write_now(item)
         if not self._writable.is_set():
             await self._writable.wait()  # a worker that stops reading holds at most one frame here
             if self.lost.is_set():
@@ -352,7 +366,7 @@ class SocketSessions:
                 yield self._decode(await conn.read())  # a frame over the limit raises MessageTooLarge
 
         async def answer() -> None:
-            async with contextlib.aclosing(self.servicer.Session(requests(), None)) as answers:
+            async with contextlib.aclosing(self.servicer.Session(requests(), None, direct=conn)) as answers:
                 async for item in answers:  # aclosing: the handler's finally runs even when cancelled here
                     await conn.write(item)
 

@@ -297,3 +297,59 @@ def test_the_round_records_each_pushs_norm_whichever_pass_measures_it(n):
         want = [float(np.sqrt(np.sum(x["a"].astype(np.float64) ** 2))) for x in g]
         assert [w["norm"] for w in records[0].workers] == pytest.approx(want, rel=1e-5)
     asyncio.run(main())
+
+
+class _Writer:
+    """A socket session's write side (servicer.DirectWriter), recording what is written when."""
+
+    def __init__(self, core: ParameterServerCore, writable: bool):
+        self.core, self.writable, self.written = core, writable, []
+
+    def writable_now(self) -> bool:
+        return self.writable
+
+    def write_now(self, item) -> None:
+        self.written.append((self.core.model.version, self.core.round.closing, item.data))
+
+
+def test_answers_written_at_the_release_are_the_pulls_own_and_counted_once():
+    """A session pull waiting at the barrier is answered at the release itself when its socket
+    can take the answer now (nothing is yielded then), and in its turn otherwise: the same
+    bytes either way, and every pull counted once in the metrics."""
+    from rlps.server.servicer import ParameterServerServicer
+
+    async def main():
+        core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, INIT)
+        servicer = ParameterServerServicer(core)
+        direct, blocked = _Writer(core, True), _Writer(core, False)
+        woke_before_write = []
+
+        async def pull(writer: _Writer, worker: str) -> list[bytes]:
+            req = pb.PullRequest(worker_id=worker, min_version=1, inline=True)
+            items = [x.data async for x in servicer._session_pull(req, direct=writer)]
+            woke_before_write.append(not writer.written and writer.writable)
+            return items
+
+        tasks = [asyncio.ensure_future(pull(direct, "w0")), asyncio.ensure_future(pull(blocked, "w1"))]
+        for _ in range(1000):  # loop passes until both wait at the barrier (no timing involved)
+            if len(core._waiters) == 2:
+                break
+            await asyncio.sleep(0)
+        assert len(core._waiters) == 2, "the session pulls do not wait with an answer for the release"
+        g = {"a": np.ones(8, np.float32)}
+        for i in range(2):
+            await core.push(header(f"w{i}", 0, g), chunks(g))
+        items0, items1 = await asyncio.wait_for(asyncio.gather(*tasks), 5)
+        return core, direct, blocked, items0, items1, woke_before_write
+
+    core, direct, blocked, items0, items1, woke_before_write = asyncio.run(main())
+    assert items0 == [] and blocked.written == [] and not any(woke_before_write)
+    (version, closing, answer), = direct.written
+    assert version == 1 and not closing  # at the release of version 1, before the waiter woke
+    assert items1 == [answer]  # the same answer, in its turn
+    msg = pb.SessionResponse.FromString(answer)
+    assert msg.weights.version == 1
+    assert np.frombuffer(msg.weights.data, np.float32).tolist() == [-2.0] * 8
+    sample = core.metrics.registry.get_sample_value
+    assert sample("rlps_pull_bytes_total") == 2 * INIT["a"].nbytes
+    assert sample("rlps_grpc_request_duration_seconds_count", {"method": "PullWeights"}) == 2
