@@ -449,6 +449,11 @@ class ParameterServerCore:
         work, buffer = await self._receive_push(arrival, header, data, specs, segment)
         if arrival.folded:  # folded with the pushes before it, in one pass: committed already
             return self._ack(version)
+        if self.model.nbytes < _INLINE_STEP_BYTES:
+            # Folded on the event loop: nothing in _commit suspends, so no cancel can land
+            # midway, and this push waits for the release (released_version) before the close
+            # runs: the round's last pusher is answered with the others at the release.
+            return await self._commit(work, arrival, buffer, version)
         # From here the push is committed: a fold in a thread cannot be stopped, so the fold
         # and its bookkeeping run to the end even if this handler is cancelled (a retry then
         # finds the push in and is acknowledged as a duplicate, never folded twice).

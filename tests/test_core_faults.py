@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rlps.server import errors
-from rlps.server.core import ParameterServerCore, Settings
+from rlps.server.core import _INLINE_STEP_BYTES, ParameterServerCore, Settings
 from rlps.v1 import parameter_server_pb2 as pb
 from conftest import chunks, header, spec_protos
 
@@ -153,7 +153,8 @@ def test_push_cancelled_during_a_threaded_fold_is_counted_once():
     import threading
 
     async def main():
-        n = 400_000  # 1.6 MB: numeric work runs in threads
+        n = 1_200_000  # 4.8 MB, above core._INLINE_STEP_BYTES: numeric work runs in threads
+        assert n * 4 >= _INLINE_STEP_BYTES
         init = {"a": np.zeros(n, np.float32)}
         core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, init)
         g = {"a": np.ones(n, np.float32)}
@@ -353,3 +354,36 @@ def test_answers_written_at_the_release_are_the_pulls_own_and_counted_once():
     sample = core.metrics.registry.get_sample_value
     assert sample("rlps_pull_bytes_total") == 2 * INIT["a"].nbytes
     assert sample("rlps_grpc_request_duration_seconds_count", {"method": "PullWeights"}) == 2
+
+
+def test_every_exchange_of_a_round_is_answered_at_the_release_the_last_pushers_too():
+    """Socket sessions exchanging at the barrier: the push that closes the round waits for the
+    release like the others (a small model folds on the loop), so all k answers are written by
+    the release, none in a task's turn afterwards."""
+    from rlps.server.servicer import ParameterServerServicer
+
+    async def main():
+        core = await started(Settings(barrier_size=3, aggregator="sum", optimizer="sgd", lr=1.0), 3, INIT)
+        servicer = ParameterServerServicer(core)
+        writers = [_Writer(core, True) for _ in range(3)]
+        g = {"a": np.ones(8, np.float32)}
+
+        async def session(i: int) -> list:
+            hdr = header(f"w{i}", 0, g)
+            hdr.data = g["a"].tobytes()
+
+            async def requests():
+                yield pb.SessionRequest(exchange=hdr)
+
+            return [x async for x in servicer.Session(requests(), None, direct=writers[i])]
+
+        yielded = [await asyncio.wait_for(asyncio.gather(*(session(i) for i in range(3))), 5)]
+        return writers, yielded
+
+    writers, yielded = asyncio.run(main())
+    assert yielded == [[[], [], []]]
+    for w in writers:
+        (version, closing, answer), = w.written
+        msg = pb.SessionResponse.FromString(answer)
+        assert version == 1 and not closing and msg.exchanged.ack.next_version == 1
+        assert np.frombuffer(msg.exchanged.weights.data, np.float32).tolist() == [-3.0] * 8
