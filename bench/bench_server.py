@@ -9,7 +9,8 @@
    over same-host shared memory (shm=True), next to raw
    loopback TCP moving the same bytes (the ceiling on this machine) and to gRPC
    alone moving them in rlps's chunks with rlps's options (the ceiling of the
-   Python gRPC stack).
+   Python gRPC stack). Pushes twice: a new worker's first push, and a worker's
+   push in steady state (the same worker in later rounds).
 2. barrier: overhead for the paper's small network (~9k parameters) with 8
    workers, from the moment the last worker starts its push until every worker
    holds the new weights; push + pull and exchange (one Session message each
@@ -305,22 +306,56 @@ def throughput(size_mb: int, reps: int, path: str = "tcp") -> tuple[float, float
         server.close()
 
 
+def steady_push(size_mb: int, reps: int, path: str = "tcp") -> float:
+    """Push GB/s of a worker in steady state: the same worker, round after round, on its open
+    session (and its shared-memory segment, created and faulted in by the first rounds). Two
+    workers; each round the timed worker pushes first (its push is counted until the server has
+    validated and folded it, as in throughput()), then the other pushes, which closes the round,
+    and both pull: no optimizer step or release is inside the timed push."""
+    n = size_mb * MB // 4
+    init = {"w": np.zeros(n, np.float32)}
+    grad = {"w": np.ones(n, np.float32)}
+    server = Server(workers=2)
+    cs = []
+    try:
+        cs = joined(server, "s", 2, init, path)
+        for c in cs:
+            c.pull(0)
+        times = []
+        for v in range(reps + 2):  # two warm-up rounds
+            t0 = time.perf_counter()
+            cs[0].push(v, grad, reward=0.0, loss=1.0)
+            times.append(time.perf_counter() - t0)
+            cs[1].push(v, grad, reward=0.0, loss=1.0)
+            for c in cs:
+                c.pull(v + 1)
+        return n * 4 / statistics.median(times[2:]) / 1e9
+    finally:
+        for c in cs:
+            c.close()
+        server.close()
+
+
 def run_throughput(sizes: list[int], reps: int) -> None:
     print(f"== payload throughput (GB/s, median of {reps} after a warm-up; server in its own process)")
     print("   gRPC only: a bare grpc.aio server and sync client with rlps's options and chunks, one copy per"
           " side and message")
     print("   rlps over TCP on the gRPC Session call (tcp-grpc) and on the server's TCP session port (tcp)")
+    print("   push: a new worker's first push (its session and segment set up on the way); steady: the same"
+          " worker's push in later rounds")
     print(f"{'model':>8} {'raw TCP':>8} {'gRPC push':>10} {'gRPC pull':>10} | {'rlps gRPC':>10} {'':>6}"
-          f" | {'TCP push':>8} {'TCP pull':>8} {'push/raw':>8} {'pull/raw':>8} | {'shm push':>8} {'shm pull':>8}")
+          f" | {'TCP push':>8} {'TCP pull':>8} {'push/raw':>8} {'pull/raw':>8} | {'shm push':>8} {'shm pull':>8}"
+          f" | {'steady TCP push':>15} {'steady shm push':>15}")
     for size in sizes:
         tcp = raw_tcp_gbps(size * MB, reps)
         gpush, gpull = grpc_only_gbps(size * MB, reps)
         rpush, rpull = throughput(size, reps, "tcp-grpc")
         push, pull = throughput(size, reps, "tcp")
         spush, spull = throughput(size, reps, "shm")
+        steady_tcp, steady_shm = steady_push(size, reps, "tcp"), steady_push(size, reps, "shm")
         print(f"{size:>6}MB {tcp:>8.2f} {gpush:>10.2f} {gpull:>10.2f} | {rpush:>5.2f} {rpull:>5.2f}  "
-              f"     | {push:>8.2f} {pull:>8.2f} {push / tcp:>8.0%} {pull / tcp:>8.0%} | {spush:>8.2f} {spull:>8.2f}",
-              flush=True)
+              f"     | {push:>8.2f} {pull:>8.2f} {push / tcp:>8.0%} {pull / tcp:>8.0%} | {spush:>8.2f} {spull:>8.2f}"
+              f" | {steady_tcp:>15.2f} {steady_shm:>15.2f}", flush=True)
 
 
 # ------------------------------------------------------------------ barrier

@@ -29,7 +29,7 @@ from rlps.channel import MAX_MESSAGE_BYTES
 from rlps.client import RlpsClientError
 from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.core import Settings
-from rlps.session import FRAME, LocalSession, Session, TcpSession, Watchdog, frame
+from rlps.session import FRAME, LocalSession, Session, SocketSession, TcpSession, Watchdog, frame
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import data_header
 
@@ -561,3 +561,44 @@ def test_a_peer_that_stops_answering_or_reading_ends_the_operation_at_its_deadli
         listener.close()
         for c in accepted:
             c.close()
+
+
+def test_the_read_ahead_gives_every_frame_exactly_whatever_the_sizes_and_the_pieces():
+    """The client reads ahead of the frame it asks for (one recv for a small answer) and reads
+    long frames straight into their buffer: frames of every size around the buffer's, sent in
+    pieces of random sizes, come out byte for byte, in order."""
+    from rlps.session import READ_AHEAD
+
+    a, b = socket.socketpair()
+    s = SocketSession(a, None, Watchdog())
+    try:
+        assert b.recv(FRAME.size) == FRAME.pack(0)  # the (empty) token frame
+        rng = np.random.default_rng(3)
+        sizes = [0, 1, 3, 11, 4096, READ_AHEAD // 2 - 1, READ_AHEAD // 2, READ_AHEAD - 5, READ_AHEAD,
+                 READ_AHEAD + 7, 300_000, 5, 2, READ_AHEAD * 3 + 1, 1]
+        frames = [rng.bytes(n) for n in sizes]
+        wire = b"".join(FRAME.pack(len(f)) + f for f in frames)
+
+        def send():
+            pos = 0
+            while pos < len(wire):
+                step = int(rng.integers(1, 70_000))
+                b.sendall(wire[pos:pos + step])
+                pos += step
+
+        t = threading.Thread(target=send, daemon=True)
+        t.start()
+        s.arm(30)
+        for i, f in enumerate(frames):
+            n = s._length()
+            if i % 2:
+                got = bytearray(n)
+                s._read_into(memoryview(got))
+            else:
+                got = s._read(n)
+            assert bytes(got) == f, f"frame {i} of {len(f)} bytes"
+        s.disarm()
+        t.join(10)
+    finally:
+        s.close()
+        b.close()

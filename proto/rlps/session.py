@@ -229,6 +229,10 @@ def tcp_host(target: str) -> str | None:
     return t.split(":")[0] or None
 
 
+#: What a socket session reads ahead of the frame it asks for, at most (one buffer per session).
+READ_AHEAD = 1 << 16
+
+
 class SocketSession:
     """One session on one of the server's plain sockets, with the interface of Session.
 
@@ -249,6 +253,8 @@ class SocketSession:
             self._sock.close()
             raise
         self._decode = chunk_decoder(pb.SessionResponse)
+        self._ahead = memoryview(bytearray(READ_AHEAD))  # bytes read past the frame asked for
+        self._lo = self._hi = 0
         self._watchdog = watchdog
         self._cancelled = False
         self.closed = False
@@ -287,16 +293,38 @@ class SocketSession:
         except OSError:
             raise self._broken() from None
 
+    def _recv(self, view: memoryview) -> int:
+        try:
+            k = self._sock.recv_into(view)
+        except OSError:
+            raise self._broken() from None
+        if k == 0:
+            raise self._broken()
+        return k
+
     def _read_into(self, view: memoryview) -> None:
-        got, n = 0, len(view)
-        while got < n:
-            try:
-                k = self._sock.recv_into(view[got:])
-            except OSError:
-                raise self._broken() from None
-            if k == 0:
-                raise self._broken()
-            got += k
+        """Exactly len(view) bytes: first what was read ahead, then from the socket. A short read
+        fills the read-ahead buffer (an answer's length, header and a small model inline come in
+        one recv, not three); a long one goes straight into `view`."""
+        n = len(view)
+        have = self._hi - self._lo
+        if have:
+            k = min(n, have)
+            view[:k] = self._ahead[self._lo:self._lo + k]
+            self._lo += k
+            if k == n:
+                return
+            view, n = view[k:], n - k
+        if n >= READ_AHEAD // 2:
+            got = 0
+            while got < n:
+                got += self._recv(view[got:])
+            return
+        self._lo = self._hi = 0
+        while self._hi < n:
+            self._hi += self._recv(self._ahead[self._hi:])
+        view[:] = self._ahead[:n]
+        self._lo = n
 
     def _read(self, n: int) -> bytearray:
         buf = bytearray(n)
