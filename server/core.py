@@ -43,6 +43,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
+import math
 import os
 import time
 from collections import deque
@@ -1022,8 +1023,8 @@ class ParameterServerCore:
         return RoundRecord(
             round=self.model.version - 1, version=self.model.version, time=now - self._start, wall=time.time(),
             env_steps=self.counters_after_step[1], round_env_steps=round_steps,
-            reward_mean=float(np.mean([a.update.reward for a in arrivals])),
-            loss_mean=float(np.mean([a.update.loss for a in arrivals])), aggregator=self.rule.name,
+            reward_mean=_mean([a.update.reward for a in arrivals]),
+            loss_mean=_mean([a.update.loss for a in arrivals]), aggregator=self.rule.name,
             workers=workers,
             dropped=list(self.round.dropped), timed_out=self.round.timed_out,
             clipped=[a.member.worker_id for a in arrivals if a.clipped],
@@ -1176,6 +1177,11 @@ class ParameterServerCore:
 #: A layout of nbytes holds about this many copies of the model: weights, float64 S0 and S1
 #: (2 x each), two released slots and at least two staging buffers.
 _COPIES_PER_MODEL = 9
+
+
+def _mean(values: list[float]) -> float:
+    """The exactly rounded mean (math.fsum; a tenth of np.mean's cost on a round's few values)."""
+    return math.fsum(values) / len(values)
 
 
 def _norm_in_check(nbytes: int) -> bool:

@@ -117,6 +117,12 @@ def _sum_sq(v: np.ndarray, t: np.ndarray) -> float:
         sq = float(np.vecdot(v, v))
         if math.isfinite(sq):
             return sq
+    return _exact_sq(v, t)
+
+
+def _exact_sq(v: np.ndarray, t: np.ndarray) -> float:
+    """Sum of squares through float64 squares in the scratch block `t` (narrow dtypes, and
+    chunks whose squares overflow their own precision)."""
     t = t[:v.size]
     np.multiply(v, v, out=t, dtype=np.float64)
     return float(np.add.reduce(t))
@@ -133,9 +139,7 @@ def _checked_sq(v: np.ndarray, t: np.ndarray) -> float | None:
             return sq
     if not np.isfinite(v).all():
         return None
-    t = t[:v.size]
-    np.multiply(v, v, out=t, dtype=np.float64)
-    return float(np.add.reduce(t))
+    return _exact_sq(v, t)
 
 
 def checked_norm(payload, runs: Sequence["Run"]) -> float | None:
