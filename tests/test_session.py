@@ -490,3 +490,23 @@ def test_same_host_pushes_in_before_a_turn_fold_together_and_a_nan_among_them_is
     assert scrape(ref)["rlps_pushes_folded_together_total"] == 0
     for k in init:
         assert w.tensors[k].tobytes() == want.tensors[k].tobytes()
+
+
+def test_a_pulls_specs_are_parsed_once_per_layout_and_a_new_layout_is_read_again():
+    """The client keeps the specs of the last layout it pulled (every pull repeats them); a
+    header with other tensors, even of the same names and total size, is parsed again."""
+    from rlps.wire import Spec
+
+    c = ParameterServerClient("127.0.0.1:1", name="x")  # no call is made
+    a = [Spec("w", pb.FLOAT32, (6, 4)), Spec("b", pb.FLOAT32, (4,))]
+    b = [Spec("w", pb.FLOAT32, (4, 6)), Spec("b", pb.FLOAT32, (4,))]  # same names and bytes, w transposed
+    h = lambda specs: pb.PullHeader.FromString(  # noqa: E731 (a fresh parse, as from the wire)
+        pb.PullHeader(version=1, tensors=[s.to_proto() for s in specs]).SerializeToString())
+    first = c._specs_of(h(a))
+    assert first == a and c._specs_of(h(a)) is first
+    again = c._specs_of(h(b))
+    assert again == b and again is not first
+    w = c._weights(h(b), bytearray(28 * 4))
+    assert w.tensors["w"].shape == (4, 6) and w.tensors["b"].shape == (4,)
+    assert c._specs_of(h(a)) == a
+    c.close()
