@@ -364,9 +364,9 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             encoded, mode = self._header(released, request, wrap, key)
             if mode == "stream" or not direct.writable_now():
                 return None  # answered when this task wakes
-            answered = True
             self._count_shm(mode, released)  # counted before the worker can read its answer
             self.calls.count("PullWeights", code, t0)
+            answered = True  # last: whatever raised before it leaves the answer to this task
             return functools.partial(direct.write_now, encoded)
 
         try:
