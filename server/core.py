@@ -698,17 +698,32 @@ class ParameterServerCore:
                 f"total_bytes {declared} does not match the tensors' shapes ({total} bytes)", "wrong_length")
         view = memoryview(buffer)
         pos = 0
-        async for chunk in data:
-            n = len(chunk)
-            if n > CHUNK_LIMIT:
-                raise errors.InvalidUpdate(f"chunk of {n} bytes exceeds the {CHUNK_LIMIT}-byte limit",
-                                           "chunk_too_large")
-            if pos + n > total:
-                raise errors.InvalidUpdate(
-                    f"payload longer than its tensors: more than {total} bytes for the shapes given",
-                    "wrong_length")
-            view[pos:pos + n] = chunk
-            pos += n
+        # A socket session reads each large chunk straight into the buffer (no copy here);
+        # whatever arrives after we stop (a refusal, a cancel) goes to memory of its own.
+        land = getattr(data, "land", None)
+        chunks = data.__aiter__()
+        try:
+            while True:
+                if land is not None:
+                    land(view[pos:total])
+                try:
+                    chunk = await chunks.__anext__()
+                except StopAsyncIteration:
+                    break
+                n = len(chunk)
+                if n > CHUNK_LIMIT:
+                    raise errors.InvalidUpdate(f"chunk of {n} bytes exceeds the {CHUNK_LIMIT}-byte limit",
+                                               "chunk_too_large")
+                if pos + n > total:
+                    raise errors.InvalidUpdate(
+                        f"payload longer than its tensors: more than {total} bytes for the shapes given",
+                        "wrong_length")
+                if not (land is not None and _lands_at(chunk, view, pos)):
+                    view[pos:pos + n] = chunk
+                pos += n
+        finally:
+            if land is not None:
+                land(None)
         if pos != total:
             if declared:
                 raise errors.StreamCut(f"stream cut off mid-push after {pos} of {total} bytes; nothing was counted")
@@ -1233,6 +1248,12 @@ async def _inline(payload: bytes, rest: AsyncIterator[bytes]) -> AsyncIterator[b
     yield memoryview(payload)
     async for _ in rest:
         raise errors.InvalidUpdate("a push with data in its header carries no data chunks", "invalid")
+
+
+def _lands_at(chunk: memoryview, view: memoryview, pos: int) -> bool:
+    """`chunk` is the bytes of `view` at `pos` already (read there by a socket session)."""
+    return (isinstance(chunk, memoryview) and chunk.obj is view.obj
+            and np.frombuffer(chunk, np.uint8).ctypes.data == np.frombuffer(view, np.uint8).ctypes.data + pos)
 
 
 def _diff(got: list[Spec], want: list[Spec]) -> str:

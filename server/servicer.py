@@ -37,6 +37,33 @@ class DirectWriter(Protocol):
     def write_now(self, item: Encoded) -> None:
         """Write one answer now (only after writable_now())."""
 
+    def land(self, dest: memoryview | None) -> None:
+        """Read the next large data chunk straight into `dest` (None: no more, and a chunk
+        still arriving is moved to memory of its own, so `dest` may be reused at once)."""
+
+
+class PushData:
+    """A session push's data chunks: exactly `expect` bytes, each within the header timeout.
+    `land` (a socket session's, else None) lets the core read a chunk straight into its
+    staging buffer instead of copying it there."""
+
+    def __init__(self, servicer: "ParameterServerServicer", stream, expect: int,
+                 direct: DirectWriter | None = None):
+        self._servicer, self._stream, self.expect, self.got = servicer, stream, expect, 0
+        self.land = getattr(direct, "land", None)
+
+    def __aiter__(self) -> "PushData":
+        return self
+
+    async def __anext__(self) -> memoryview:
+        if self.got >= self.expect:
+            raise StopAsyncIteration
+        chunk = await self._servicer._next_data(self._stream)
+        if chunk is None:
+            raise errors.StreamCut(f"session ended after {self.got} of {self.expect} bytes of a push")
+        self.got += len(chunk)
+        return chunk
+
 
 SERVICE_PREFIX = "/rlps.v1.ParameterServer/"
 #: Pulls that stream data at the same time; the others wait after their header.
@@ -286,10 +313,10 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                     continue
                 kind = msg.WhichOneof("payload") if chunk_data(msg) is None else "data"
                 if kind == "push":
-                    yield await self._session_push(msg.push, stream)
+                    yield await self._session_push(msg.push, stream, direct)
                 elif kind == "exchange":
                     header = msg.exchange
-                    answer = await self._session_push(header, stream)
+                    answer = await self._session_push(header, stream, direct)
                     accepted = answer.WhichOneof("payload") == "ack"
                     if not accepted:
                         yield answer
@@ -313,25 +340,15 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         finally:
             self.metrics.sessions_open.dec()
 
-    async def _session_push(self, header: pb.PushHeader, stream) -> pb.SessionResponse:
+    async def _session_push(self, header: pb.PushHeader, stream,
+                            direct: DirectWriter | None = None) -> pb.SessionResponse:
         """One push inside a session: exactly total_bytes of data follow (none for shared memory)."""
         t0, code = time.monotonic(), grpc.StatusCode.OK
-        expect = 0 if header.HasField("shm") or header.data else header.total_bytes
-        got = 0
-
-        async def data() -> AsyncIterator[memoryview]:
-            nonlocal got
-            while got < expect:
-                chunk = await self._next_data(stream)
-                if chunk is None:
-                    raise errors.StreamCut(f"session ended after {got} of {expect} bytes of a push")
-                got += len(chunk)
-                yield chunk
-
+        data = PushData(self, stream, 0 if header.HasField("shm") or header.data else header.total_bytes, direct)
         try:
             if not (header.HasField("shm") or header.data or header.total_bytes):
                 raise errors.InvalidUpdate("a push in a session must declare total_bytes", "wrong_length")
-            answer = pb.SessionResponse(ack=ack_proto(await self.core.push(header, data())))
+            answer = pb.SessionResponse(ack=ack_proto(await self.core.push(header, data)))
         except (errors.StreamCut, errors.HeaderTimeout) as e:
             code = status_of(e)  # the stream broke: the interceptor refuses the whole call
             raise
@@ -345,7 +362,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             raise
         finally:
             self.calls.count("PushGradient", code, t0)
-        async for _ in data():  # the rest of a refused push's bytes
+        async for _ in data:  # the rest of a refused push's bytes
             pass
         return answer
 

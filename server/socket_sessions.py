@@ -47,7 +47,7 @@ from rlps.server.metrics import CallMetrics
 from rlps.server.servicer import ParameterServerServicer, session_decoder, session_error, status_of
 from rlps.session import FRAME, data_prefix, frame
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import encode_chunk
+from rlps.wire import data_length, encode_chunk
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,19 @@ log = logging.getLogger(__name__)
 READ_AHEAD = READ_BUFFER_BYTES
 #: Frames up to about this size are parsed out of one shared read buffer; larger ones get their own.
 SCRATCH_BYTES = 64 * 1024
+
+
+class Landed:
+    """A data chunk's payload read straight into the buffer `land` named (or, if that was
+    withdrawn while it arrived, into memory of its own): the frame is decoded already."""
+
+    __slots__ = ("view",)
+
+    def __init__(self, view: memoryview):
+        self.view = view
+
+    def __len__(self) -> int:
+        return self.view.nbytes
 
 
 class FrameReader(asyncio.BufferedProtocol):
@@ -68,6 +81,9 @@ class FrameReader(asyncio.BufferedProtocol):
         self._lo = self._hi = 0  # unparsed bytes of the scratch buffer
         self._body: memoryview | None = None  # a large frame in progress, and how much of it arrived
         self._body_got = 0
+        self._payload = False  # the large frame in progress is a data chunk's payload only (Landed)
+        self._borrowed = False  # ... and it is being read into the buffer `land` named
+        self._dest: memoryview | None = None  # where the next large data chunk goes (land)
         self._deferred = False  # a large frame's start waits in the scratch buffer until it is asked for
         self._frames: collections.deque = collections.deque()
         self._queued = 0
@@ -101,7 +117,8 @@ class FrameReader(asyncio.BufferedProtocol):
             self._body_got += nbytes
             if self._body_got == len(self._body):
                 body, self._body = self._body, None
-                self._deliver(body)
+                self._deliver(Landed(body) if self._payload else body)
+                self._payload = self._borrowed = False
         else:
             self._hi += nbytes
             self._parse()
@@ -150,6 +167,20 @@ class FrameReader(asyncio.BufferedProtocol):
                     return
                 self._deferred = False
                 have = avail - FRAME.size
+                if self._dest is not None:
+                    head = data_length(self._scratch[start:start + min(have, 11)])
+                    if head is None and have < 11 and self._scratch[start:start + 1] in (b"", b"\x12"):
+                        if start + 11 > len(self._scratch):
+                            self._compact()
+                        break  # maybe a data chunk whose header is not all here yet: read on
+                    if head is not None and head[0] + head[1] == n and head[0] <= len(self._dest):
+                        # A data chunk the session has a place for: its payload goes there.
+                        body, self._dest = self._dest[:head[0]], None
+                        body[:have - head[1]] = self._scratch[start + head[1]:self._hi]
+                        self._body, self._body_got = body, have - head[1]
+                        self._payload = self._borrowed = True
+                        self._lo = self._hi = 0
+                        return
                 # Not zeroed (bytearray would be): recv overwrites it. Large blocks come back from
                 # malloc's free lists once one was freed, so a push's frames reuse warm pages.
                 self._body = memoryview(np.empty(n, np.uint8))
@@ -163,6 +194,16 @@ class FrameReader(asyncio.BufferedProtocol):
                 break
         if self._lo == self._hi:
             self._lo = self._hi = 0
+
+    def land(self, dest: memoryview | None) -> None:
+        """Read the next large data chunk's payload straight into `dest` (if it fits) and
+        deliver it as `Landed`. None withdraws it: a payload still arriving in the old place
+        moves to memory of its own (the owner may reuse the buffer at once)."""
+        if dest is None and self._borrowed:
+            own = memoryview(np.empty(len(self._body), np.uint8))
+            own[:self._body_got] = self._body[:self._body_got]
+            self._body, self._borrowed = own, False
+        self._dest = dest
 
     def _deliver(self, data) -> None:
         self._frames.append(data)
@@ -363,7 +404,8 @@ class SocketSessions:
 
         async def requests() -> AsyncIterator:
             while True:
-                yield self._decode(await conn.read())  # a frame over the limit raises MessageTooLarge
+                item = await conn.read()  # a frame over the limit raises MessageTooLarge
+                yield item.view if type(item) is Landed else self._decode(item)
 
         async def answer() -> None:
             async with contextlib.aclosing(self.servicer.Session(requests(), None, direct=conn)) as answers:

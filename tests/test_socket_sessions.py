@@ -473,6 +473,103 @@ def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_a
     asyncio.run(scenario())
 
 
+async def _reader_and_socket():
+    """A FrameReader on a loopback listener and the client socket connected to it."""
+    import asyncio
+
+    from rlps.server.socket_sessions import FrameReader
+
+    loop = asyncio.get_running_loop()
+    readers: list = []
+    server = await loop.create_server(lambda: FrameReader(MAX_MESSAGE_BYTES, readers.append), "127.0.0.1", 0)
+    sock = socket.create_connection(("127.0.0.1", server.sockets[0].getsockname()[1]), timeout=30)
+    deadline = loop.time() + 20
+    while not readers and loop.time() < deadline:
+        await asyncio.sleep(0.01)
+    return server, sock, readers[0]
+
+
+def test_a_data_chunk_lands_in_the_buffer_the_session_names_and_nothing_else_does():
+    """A push's large data chunk is read straight into the staging buffer `land` names (no copy
+    after the kernel's): delivered as its payload, a view of that buffer. Not landed, and
+    delivered as the frame it is: a large frame that is no data chunk, a chunk larger than the
+    place named, any frame after the one that landed."""
+    import asyncio
+
+    from rlps.server.socket_sessions import Landed
+
+    rng = np.random.default_rng(3)
+    one, two, other = (rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in (3 << 20, 2 << 20, 1 << 20))
+    not_data = b"\x0a" + other  # a large frame whose first byte is no data chunk's tag
+
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+        server, sock, r = await _reader_and_socket()
+        staging = bytearray(4 << 20)
+        view = memoryview(staging)
+        sender = loop.run_in_executor(None, sock.sendall, b"".join(
+            frame(data_header(len(x)) + x) for x in (one, two)) + frame(not_data) + frame(data_header(len(two)) + two))
+        r.land(view[100:])
+        got = await asyncio.wait_for(r.read(), 20)
+        assert type(got) is Landed and got.view.obj is staging and bytes(got.view) == one
+        assert staging[100:100 + len(one)] == one and not any(staging[:100])
+        r.land(view[100 + len(one):])  # 1 MiB left: the 2 MiB chunk does not fit
+        got = await asyncio.wait_for(r.read(), 20)
+        assert type(got) is not Landed and bytes(got) == data_header(len(two)) + two
+        assert not any(staging[100 + len(one):])
+        r.land(view[:])
+        got = await asyncio.wait_for(r.read(), 20)
+        assert type(got) is not Landed and bytes(got) == not_data
+        got = await asyncio.wait_for(r.read(), 20)  # the place was taken by the frame before
+        assert type(got) is Landed and got.view.obj is staging and bytes(got.view) == two
+        r.land(None)
+        before = bytes(staging)
+        sock.sendall(frame(data_header(len(two)) + two))  # nothing named: a frame of its own
+        got = await asyncio.wait_for(r.read(), 20)
+        assert type(got) is not Landed and bytes(got) == data_header(len(two)) + two and bytes(staging) == before
+        await asyncio.wait_for(sender, 20)
+        sock.close()
+        server.close()
+
+    asyncio.run(scenario())
+
+
+def test_a_chunk_still_arriving_when_its_place_is_withdrawn_goes_on_in_memory_of_its_own():
+    """A push given up mid-chunk (refused, cancelled) returns its staging buffer, which the next
+    push may take at once: the chunk's remaining bytes must not land there. Withdrawn halfway,
+    the rest is read elsewhere, the buffer keeps what was put in it after, and the chunk is
+    delivered whole."""
+    import asyncio
+
+    from rlps.server.socket_sessions import Landed
+
+    payload = np.random.default_rng(4).integers(0, 256, 4 << 20, dtype=np.uint8).tobytes()
+    wire = frame(data_header(len(payload)) + payload)
+    half = len(wire) // 2
+
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+        server, sock, r = await _reader_and_socket()
+        staging = bytearray(len(payload))
+        r.land(memoryview(staging))
+        pending = asyncio.ensure_future(r.read())
+        await loop.run_in_executor(None, sock.sendall, wire[:half])
+        deadline = loop.time() + 20
+        while r._body_got < half - 64 and loop.time() < deadline:
+            await asyncio.sleep(0.01)
+        assert r._borrowed and r._body.obj is staging
+        r.land(None)
+        staging[:] = b"\xaa" * len(staging)  # the next push's bytes
+        await loop.run_in_executor(None, sock.sendall, wire[half:])
+        got = await asyncio.wait_for(pending, 20)
+        assert type(got) is Landed and got.view.obj is not staging and bytes(got.view) == payload
+        assert staging == b"\xaa" * len(staging)
+        sock.close()
+        server.close()
+
+    asyncio.run(scenario())
+
+
 def test_a_connection_that_never_sends_its_token_is_closed_at_the_header_timeout(kind):
     with server(workers=1, header_timeout=0.5) as h:
         init, c = one(h, kind)
