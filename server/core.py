@@ -397,13 +397,13 @@ class ParameterServerCore:
         """Accept one update; refusals raise errors.Refused and change nothing."""
         member = self._member(header.worker_id)
         for what in ("reward", "loss"):
-            if not np.isfinite(getattr(header, what)):
+            if not math.isfinite(getattr(header, what)):
                 raise errors.InvalidUpdate(f"{what} is not finite: {getattr(header, what)}", "non_finite")
         metrics = check_metrics(header.metrics) if header.metrics else {}
         if isinstance(metrics, str):
             raise errors.InvalidUpdate(metrics, "invalid_metrics")
         if header.data:
-            data = _inline(header.data, data)
+            data = _Inline(header.data, data)
         if header.kind not in _KNOWN_KINDS:
             raise errors.InvalidUpdate(f"unknown update kind {header.kind}: GRADIENT, PARAMETERS or INITIAL",
                                        "wrong_kind")
@@ -582,7 +582,7 @@ class ParameterServerCore:
                 await self._wait(arrival.turn)
                 work = (self._validate_and_fold, specs, segment, arrival)
             else:
-                buffer = await self._stage(arrival)
+                buffer = None if isinstance(data, _Inline) else await self._stage(arrival)
                 payload = await self._receive(specs, data, header.total_bytes, buffer)
                 _set_norm(arrival, await self._checked(specs, payload, self._runs(specs)))
                 arrival.ready = (specs, payload, False, buffer)
@@ -690,12 +690,19 @@ class ParameterServerCore:
 
     # ------------------------------------------------------------- data path
     async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes], declared: int,
-                       buffer: bytearray) -> memoryview:
-        """Stream a payload into a staging buffer (its length checked); nothing is folded yet."""
+                       buffer: bytearray | None) -> memoryview:
+        """Stream a payload into a staging buffer (its length checked); nothing is folded yet.
+        A payload that came inside its header (`_Inline`, no buffer) is checked where it is."""
         total = sum(s.nbytes for s in specs)
         if declared and declared != total:
             raise errors.InvalidUpdate(
                 f"total_bytes {declared} does not match the tensors' shapes ({total} bytes)", "wrong_length")
+        if buffer is None:
+            payload = data.payload
+            _check_chunk(len(payload), 0, total)
+            await data.no_chunks()
+            _check_whole(len(payload), total, declared)
+            return payload
         view = memoryview(buffer)
         pos = 0
         # A socket session reads each large chunk straight into the buffer (no copy here);
@@ -711,23 +718,14 @@ class ParameterServerCore:
                 except StopAsyncIteration:
                     break
                 n = len(chunk)
-                if n > CHUNK_LIMIT:
-                    raise errors.InvalidUpdate(f"chunk of {n} bytes exceeds the {CHUNK_LIMIT}-byte limit",
-                                               "chunk_too_large")
-                if pos + n > total:
-                    raise errors.InvalidUpdate(
-                        f"payload longer than its tensors: more than {total} bytes for the shapes given",
-                        "wrong_length")
+                _check_chunk(n, pos, total)
                 if not (land is not None and _lands_at(chunk, view, pos)):
                     view[pos:pos + n] = chunk
                 pos += n
         finally:
             if land is not None:
                 land(None)
-        if pos != total:
-            if declared:
-                raise errors.StreamCut(f"stream cut off mid-push after {pos} of {total} bytes; nothing was counted")
-            raise errors.InvalidUpdate(f"stream ended after {pos} of {total} bytes", "wrong_length")
+        _check_whole(pos, total, declared)
         return view[:total]
 
     async def _checked(self, specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float | None:
@@ -959,7 +957,7 @@ class ParameterServerCore:
         version = self.model.version
         post = None
         try:
-            post = await self._offload(self._step, alpha, beta, [a.row for a in arrivals])
+            post = await self._offload(self._step, alpha, beta, arrivals)
         except Exception:  # never wedge the barrier: release the next version with the weights as they are
             log.exception("round %d: merge or step failed; releasing version %d without this update",
                           version, version + 1)
@@ -999,17 +997,20 @@ class ParameterServerCore:
             self._background.add(task)
             task.add_done_callback(self._background.discard)
 
-    def _step(self, alpha: float, beta: float, rows: list[int]):
-        update = None
+    def _step(self, alpha: float, beta: float, arrivals: list[Arrival]):
+        update, finite = None, False
         if isinstance(self.rule, Robust):
-            self._robust = self.rule.merge(self.sums, rows, self.model.update_buffers)
+            self._robust = self.rule.merge(self.sums, [a.row for a in arrivals], self.model.update_buffers)
         else:
             buffers = self.model.update_buffers
             update = self.sums.merged_views(alpha, beta, {n: b.dtype for n, b in buffers.items()})
             if update is None:
                 self.sums.merged_into(alpha, beta, buffers)
+            # Every push was finite; their norms bound the merge, which then needs no check of its own.
+            finite = self.sums.merge_bound(alpha, beta, [a.score for a in arrivals],
+                                           [a.norm for a in arrivals]) < self.model.update_limit
         with torch_threads(1 if self.model.nbytes < _INLINE_STEP_BYTES else None):
-            self.model.step(self.sums.statistics(), self.kind, update)
+            self.model.step(self.sums.statistics(), self.kind, update, finite)
         self.model.release()
         if self.after_step is None:
             return None
@@ -1243,11 +1244,38 @@ def _after_release(job: Callable[[], None], version: int) -> None:
                       "training goes on and the latest checkpoint on disk is older", version)
 
 
-async def _inline(payload: bytes, rest: AsyncIterator[bytes]) -> AsyncIterator[bytes]:
-    """The data of a push that carries its bytes in the header (PushHeader.data)."""
-    yield memoryview(payload)
-    async for _ in rest:
-        raise errors.InvalidUpdate("a push with data in its header carries no data chunks", "invalid")
+class _Inline:
+    """The data of a push that carries its bytes in the header (PushHeader.data). A push
+    checks and folds them where they are (no staging buffer, no copy: they are in memory
+    already); an INITIAL push iterates them like a stream."""
+
+    def __init__(self, payload: bytes, rest: AsyncIterator[bytes]):
+        self.payload, self._rest = memoryview(payload), rest
+
+    async def no_chunks(self) -> None:
+        async for _ in self._rest:
+            raise errors.InvalidUpdate("a push with data in its header carries no data chunks", "invalid")
+
+    async def __aiter__(self) -> AsyncIterator[memoryview]:
+        yield self.payload
+        await self.no_chunks()
+
+
+def _check_chunk(n: int, pos: int, total: int) -> None:
+    """A chunk of n bytes at `pos` of a payload of `total`: within the chunk limit and the payload."""
+    if n > CHUNK_LIMIT:
+        raise errors.InvalidUpdate(f"chunk of {n} bytes exceeds the {CHUNK_LIMIT}-byte limit", "chunk_too_large")
+    if pos + n > total:
+        raise errors.InvalidUpdate(f"payload longer than its tensors: more than {total} bytes for the shapes given",
+                                   "wrong_length")
+
+
+def _check_whole(got: int, total: int, declared: int) -> None:
+    """The payload's end: `got` bytes of `total` (a stream cut short with a declared length is cut off)."""
+    if got != total:
+        if declared:
+            raise errors.StreamCut(f"stream cut off mid-push after {got} of {total} bytes; nothing was counted")
+        raise errors.InvalidUpdate(f"stream ended after {got} of {total} bytes", "wrong_length")
 
 
 def _lands_at(chunk: memoryview, view: memoryview, pos: int) -> bool:

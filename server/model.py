@@ -58,6 +58,16 @@ class Model:
         #: Per PARAMETER tensor, the merged update in the tensor's dtype, written in place
         #: by RoundSums.merged_into (float32 for bfloat16 tensors: NumPy has no bfloat16).
         self.update_buffers: dict[str, np.ndarray] = {}
+        #: What step() and release() reuse every round: the update buffers as torch tensors
+        #: (the same memory) and the tensors' wire bytes (the optimizer updates them in place).
+        #: On this machine each torch or NumPy call of a round's close runs with cold caches,
+        #: ~10x its cost in a loop (a 9k Adam round's step 0.5 ms against 0.05), so the
+        #: close makes as few as it can.
+        self._update_tensors: dict[str, torch.Tensor] = {}
+        self._wire: list[memoryview] = []
+        #: Half the largest finite value of the PARAMETER tensors' narrowest dtype: a merged
+        #: update bounded below it cannot overflow (Model.step's `finite`).
+        self.update_limit = 0.0
 
     @property
     def released(self) -> Released:
@@ -102,29 +112,36 @@ class Model:
         self.update_buffers = {  # filled now so that the first merge does not page-fault
             s.name: np.zeros(s.shape, np.float32 if s.dtype == pb.BFLOAT16 else s.numpy_dtype) + 0
             for s, _ in self.parameters()}
+        self._update_tensors = {n: torch.from_numpy(b) for n, b in self.update_buffers.items()}
+        self._wire = [wire_bytes(self.tensors[s.name]) for s in self.specs]
+        self.update_limit = min((torch.finfo(t.dtype).max / 2 for _, t in self.parameters()), default=0.0)
         self.release()
 
     def step(self, statistics: Mapping[str, np.ndarray], kind: str,
-             update: Mapping[str, np.ndarray] | None = None) -> None:
+             update: Mapping[str, np.ndarray] | None = None, finite: bool = False) -> None:
         """Apply one round from `update` (default: `update_buffers`): an optimizer step on
         gradients, or new parameters (FedAvg). STATISTIC tensors always get the round's summed
-        increments added.
+        increments added. `finite`: the caller has proved the PARAMETER update finite (a
+        bound below `update_limit`), so only the statistics are checked here.
         """
         assert self.optimizer is not None
-        arrays = self.update_buffers if update is None else update
+        params = self.parameters()
         with torch.no_grad():
             # Check everything before touching the model: each push was finite, but their
             # sum can still overflow the tensor's dtype (float16).
-            update = {s.name: torch.from_numpy(arrays[s.name]).to(t.dtype) for s, t in self.parameters()}
+            if update is None:
+                update = {s.name: self._update_tensors[s.name].to(t.dtype) for s, t in params}
+            else:
+                update = {s.name: torch.from_numpy(update[s.name]).to(t.dtype) for s, t in params}
             incs = {n: torch.from_numpy(np.asarray(v)).to(self.tensors[n].dtype).reshape(self.tensors[n].shape)
                     for n, v in statistics.items()}
-            bad = [n for n, u in (*update.items(), *incs.items()) if not _finite(u)]
+            bad = [n for n, u in (*(() if finite else update.items()), *incs.items()) if not _finite(u)]
             if bad:
                 raise FloatingPointError(f"merged update of {', '.join(bad)} is not finite in its dtype")
             if kind == "gradient":
-                optimizer_step(self.optimizer, [update[s.name] for s, _ in self.parameters()])
+                optimizer_step(self.optimizer, [update[s.name] for s, _ in params])
             else:
-                for spec, t in self.parameters():
+                for spec, t in params:
                     t.copy_(update[spec.name])
             for name, inc in incs.items():
                 self.tensors[name].add_(inc)
@@ -133,33 +150,51 @@ class Model:
     def release(self) -> Released:
         """Freeze the current tensors as the bytes every pull of this version reads."""
         assert self.specs is not None
-        return self.store.write(self.version, self.specs, [wire_bytes(self.tensors[s.name]) for s in self.specs])
+        return self.store.write(self.version, self.specs, self._wire)
 
 
 def optimizer_step(optimizer: torch.optim.Optimizer, grads: Sequence[torch.Tensor]) -> None:
     """One step of `optimizer` (one param group) on `grads`, in the group's order.
 
-    Once the state exists, torch's functional Adam or SGD is called with exactly the
-    arguments Optimizer.step would pass, so the bits are the same (tests/test_model.py
-    checks that against optimizer.step); what is skipped is the wrapper around it (profiler
-    hooks, the grad-mode switch, rebuilding the lists from .grad): on the paper's 9k network
-    a fused Adam step costs 32 us this way against 93 us through optimizer.step() with the
-    zero_grad after it, on every round's critical path. The first step (lazy state),
-    amsgrad, momentum and anything else take optimizer.step()."""
+    Once the state exists, the kernels Optimizer.step would reach are called with exactly
+    the arguments it would pass them, so the bits are the same (tests/test_model.py checks
+    that against optimizer.step): a fused Adam whose parameters share one dtype calls
+    torch's fused kernel itself (the step count, then _fused_adam_, as torch.optim.adam's
+    _fused_adam does), plain SGD adds -lr * grad in place (as its single-tensor loop does
+    on the CPU); other Adam and SGD settings go through torch's functional optimizers. What
+    is skipped is the Python around the kernels (profiler hooks, the grad-mode switch, the
+    lists rebuilt from .grad, the grouping by dtype): on the paper's 9k network the step
+    runs once per round with cold caches, where a fused Adam step cost 233 us through
+    torch's functional adam and 100 us this way (a 2 ms busy wait before each, to mimic a
+    round; in a loop 29 and 21 us; bench-free numbers from a throwaway script). The first
+    step (lazy state), amsgrad, momentum and anything else take optimizer.step()."""
     (group,) = optimizer.param_groups
     params = group["params"]
     if type(optimizer) is torch.optim.Adam and not group["amsgrad"]:
         states = [optimizer.state.get(p) for p in params]
         if all(states):
             beta1, beta2 = group["betas"]
-            _adam(params, list(grads), [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states], [],
-                  [st["step"] for st in states], amsgrad=False, has_complex=False, beta1=beta1, beta2=beta2,
-                  lr=group["lr"], weight_decay=group["weight_decay"], eps=group["eps"], maximize=group["maximize"],
-                  foreach=group["foreach"], capturable=group["capturable"], differentiable=group["differentiable"],
-                  fused=group["fused"], grad_scale=None, found_inf=None,
+            exp_avgs, exp_avg_sqs = [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states]
+            steps = [st["step"] for st in states]
+            if group["fused"] and _one_cpu_dtype(params) and not isinstance(group["lr"], torch.Tensor):
+                torch._foreach_add_(steps, 1)
+                kernel = torch._fused_adamw_ if group["decoupled_weight_decay"] else torch._fused_adam_
+                kernel(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
+                       beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"],
+                       maximize=group["maximize"], grad_scale=None, found_inf=None)
+                return
+            _adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, has_complex=False,
+                  beta1=beta1, beta2=beta2, lr=group["lr"], weight_decay=group["weight_decay"], eps=group["eps"],
+                  maximize=group["maximize"], foreach=group["foreach"], capturable=group["capturable"],
+                  differentiable=group["differentiable"], fused=group["fused"], grad_scale=None, found_inf=None,
                   decoupled_weight_decay=group["decoupled_weight_decay"])
             return
     if type(optimizer) is torch.optim.SGD and group["momentum"] == 0:
+        if (not group["fused"] and not group["foreach"] and group["weight_decay"] == 0 and not group["maximize"]
+                and not isinstance(group["lr"], torch.Tensor) and _one_cpu_dtype(params)):
+            for p, g in zip(params, grads):
+                p.add_(g, alpha=-group["lr"])
+            return
         _sgd(params, list(grads), [None] * len(params), weight_decay=group["weight_decay"], momentum=0.0,
              lr=group["lr"], dampening=group["dampening"], nesterov=group["nesterov"], maximize=group["maximize"],
              has_sparse_grad=False, foreach=group["foreach"], fused=group["fused"], grad_scale=None, found_inf=None)
@@ -169,6 +204,11 @@ def optimizer_step(optimizer: torch.optim.Optimizer, grads: Sequence[torch.Tenso
     optimizer.step()
     for p in params:
         p.grad = None
+
+
+def _one_cpu_dtype(params: Sequence[torch.Tensor]) -> bool:
+    """All on the CPU in one dtype: what torch would group into one call of its kernel."""
+    return bool(params) and all(p.device.type == "cpu" and p.dtype == params[0].dtype for p in params)
 
 
 @contextlib.contextmanager

@@ -47,7 +47,7 @@ from rlps.server.metrics import CallMetrics
 from rlps.server.servicer import ParameterServerServicer, session_decoder, session_error, status_of
 from rlps.session import FRAME, data_prefix, frame
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import data_length, encode_chunk
+from rlps.wire import Encoded, data_length, encode_chunk
 
 log = logging.getLogger(__name__)
 
@@ -266,6 +266,10 @@ class FrameReader(asyncio.BufferedProtocol):
             if isinstance(item, memoryview):
                 self.transport.write(data_prefix(len(item)))
                 self.transport.write(item)
+            elif type(item) is Encoded:
+                if item.framed is None:
+                    item.framed = frame(item.data)
+                self.transport.write(item.framed)
             else:
                 self.transport.write(frame(encode_chunk(item)))
         except BaseException:

@@ -386,6 +386,20 @@ class RoundSums:
 
             parallel(s0.size, merge_range)
 
+    def merge_bound(self, alpha: float, beta: float, scores: Sequence[float], norms: Sequence[float]) -> float:
+        """A bound on the magnitude of every value the round's sums and merge hold: S0, S1,
+        alpha * S1, c0 * S0 and the merged update, from the pushes' scores and L2 norms (no
+        element of a push exceeds its norm). Rounding adds at most a factor 1 + 2^-24 per
+        addition, about 1.06 after a million pushes: a bound below half a dtype's largest
+        value (Model.update_limit) proves the merge finite in it without reading it."""
+        if not norms:
+            return 0.0
+        ref = self.a_ref if self.a_ref is not None else scores[0]
+        c0 = beta + alpha * ref
+        s0 = math.fsum(norms)
+        s1 = math.fsum(abs(a - ref) * n for a, n in zip(scores, norms)) if self.s1 is not None else 0.0
+        return max(s0, s1, abs(c0) * s0 + abs(alpha) * s1)
+
     def merged_views(self, alpha: float, beta: float, dtypes: Mapping[str, np.dtype]) -> dict[str, np.ndarray] | None:
         """sum_i w_i g_i as views of the sums, shaped like the tensors, when that is what
         merged_into would write into arrays of these dtypes: the coefficient of S0 is exactly 1

@@ -110,15 +110,21 @@ def test_silent_reactivated_worker_does_not_block_turns_after_the_timeout():
     asyncio.run(main())
 
 
-def test_overflowing_merge_releases_the_weights_unchanged():
+@pytest.mark.parametrize("dtype,value,aggregator,k", [
+    (np.float16, 40000, "sum", 2),  # each finite; their sum overflows float16
+    (np.float32, 3e38, "sum", 2),  # ... float32
+    (np.float32, 1e38, "avg", 4),  # the float32 sum overflows before the 1/k
+    (np.float32, 3e38, "l-weighted", 2),  # float64 sums; the update overflows float32
+])
+def test_overflowing_merge_releases_the_weights_unchanged(dtype, value, aggregator, k):
     async def main():
-        init = {"h": np.zeros(4, np.float16)}
-        core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, init)
-        g = {"h": np.full(4, 40000, np.float16)}  # each finite; their sum overflows float16
-        await core.push(header("w0", 0, g), chunks(g))
-        await core.push(header("w1", 0, g), chunks(g))
+        init = {"h": np.zeros(4, dtype)}
+        core = await started(Settings(barrier_size=k, aggregator=aggregator, optimizer="sgd", lr=1.0), k, init)
+        g = {"h": np.full(4, value, dtype)}
+        for i in range(k):
+            await core.push(header(f"w{i}", 0, g), chunks(g))
         v, _, snap = await asyncio.wait_for(core.pull(1), 5)
-        assert v == 1 and np.frombuffer(snap, np.float16).tolist() == [0.0] * 4
+        assert v == 1 and np.frombuffer(snap, dtype).tolist() == [0.0] * 4
         assert core.metrics.rejected.labels("step_failed")._value.get() == 1
     asyncio.run(main())
 

@@ -12,9 +12,11 @@ from rlps.server.model import optimizer_step
 DTYPES = [torch.float32, torch.float64, torch.float16, torch.bfloat16]
 
 
-def make(kind: str, dtype: torch.dtype, seed: int = 0):
+def make(kind: str, dtype: torch.dtype | tuple[torch.dtype, ...], seed: int = 0):
     g = torch.Generator().manual_seed(seed)
-    params = [torch.randn(shape, generator=g).to(dtype).requires_grad_(True) for shape in ((7, 5), (5,), (3, 2, 2))]
+    dtypes = dtype if isinstance(dtype, tuple) else (dtype,) * 3
+    params = [torch.randn(shape, generator=g).to(d).requires_grad_(True)
+              for shape, d in zip(((7, 5), (5,), (3, 2, 2)), dtypes)]
     if kind == "adam":
         opt = torch.optim.Adam(params, lr=5e-3, eps=1e-5, fused=True)
     elif kind == "sgd":
@@ -51,7 +53,7 @@ def raw(params) -> list[bytes]:
     return [p.detach().contiguous().view(torch.uint8).numpy().tobytes() for p in params]
 
 
-@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("dtype", DTYPES + [(torch.float32, torch.float16, torch.float64)], ids=str)
 @pytest.mark.parametrize("kind", ["adam", "sgd", "sgd-momentum"])
 def test_optimizer_step_matches_optimizer_step_bit_for_bit(kind, dtype):
     ours, ours_opt = make(kind, dtype)

@@ -100,6 +100,40 @@ def test_streaming_sums_equal_the_naive_merge(name, case, seed, offset):
                                    rtol=1e-5, atol=1e-5 * scale + float(c0_error * s0.max()))
 
 
+
+@pytest.mark.parametrize("name", AFFINE)
+@settings(max_examples=60, deadline=None)
+@given(case=rounds(), seed=st.integers(0, 2**32 - 1), magnitude=st.sampled_from([1.0, 1e30, 1e36]),
+       exact=st.booleans())
+def test_merge_bound_holds_every_value_of_the_merge(name, case, seed, magnitude, exact):
+    """The bound the close uses to skip the merged update's finiteness check is at least
+    every value of S0, S1 and the merge (computed in float64 here, exactly enough), and the
+    merge it declares finite is finite in float32; it is what the step's check relies on."""
+    rewards, losses, samples, h = case
+    rng = np.random.default_rng(seed)
+    specs = [Spec("a", pb.FLOAT32, (5, 3)), Spec("b", pb.FLOAT32, (7,))]
+    grads = [{sp.name: (rng.standard_normal(sp.shape) * magnitude).astype(np.float32) for sp in specs}
+             for _ in rewards]
+    rule = make_rule(name)
+    scores = _scores(rule, rewards, losses, samples)
+    sums = RoundSums(specs, weighted=rule.scored, exact=exact or rule.scored)
+    for g, a in zip(grads, scores):
+        sums.fold(g, a)
+    norms = [float(np.sqrt(sum(np.sum(np.float64(v) ** 2) for v in g.values()))) for g in grads]
+    alpha, beta = rule.coefficients(scores, h)
+    bound = sums.merge_bound(alpha, beta, scores, norms)
+    with np.errstate(over="ignore", invalid="ignore"):
+        merged = sums.merged(alpha, beta)
+        out = {sp.name: np.empty(sp.shape, np.float32) for sp in specs}
+        sums.merged_into(alpha, beta, out)
+    held = [np.abs(sums.s0).max(initial=0), np.abs(sums.s0_narrow).max(initial=0)]
+    held += [np.abs(sums.s1).max()] if sums.s1 is not None else []
+    held += [np.abs(m).max() for m in merged.values()]
+    assert all(float(x) <= bound * (1 + 1e-6) for x in held)
+    if bound < float(np.finfo(np.float32).max) / 2:
+        assert all(np.isfinite(v).all() for v in out.values())
+
+
 H = 4.0
 
 

@@ -510,3 +510,25 @@ def test_a_pulls_specs_are_parsed_once_per_layout_and_a_new_layout_is_read_again
     assert w.tensors["w"].shape == (4, 6) and w.tensors["b"].shape == (4,)
     assert c._specs_of(h(a)) == a
     c.close()
+
+
+@pytest.mark.parametrize("field", ["push", "exchange"])
+@pytest.mark.parametrize("sizes", [(5, 0, 3), (70_000,), ()], ids=["small", "multibyte-lengths", "empty"])
+def test_a_push_framed_with_its_data_is_the_message_protobuf_writes(field, sizes):
+    """A socket session writes a small push's header and its bytes without joining them
+    (session.with_data); the frame must hold exactly the message protobuf would build."""
+    from rlps.session import FRAME, with_data
+
+    arrays = [np.arange(n, dtype=np.float32) + i for i, n in enumerate(sizes)]
+    views = [memoryview(a).cast("B") for a in arrays]
+    header = pb.PushHeader(worker_id="w7", version=3, reward=1.5, loss=-2.0, num_samples=9, env_steps=11,
+                           tensors=[pb.TensorSpec(name=f"t{i}", dtype=pb.FLOAT32, shape=[n])
+                                    for i, n in enumerate(sizes)],
+                           total_bytes=sum(len(v) for v in views), metrics={"kl": 0.25})
+    wire = b"".join(bytes(p) for p in with_data(field, header, views))
+    (length,) = FRAME.unpack(wire[:FRAME.size])
+    assert length == len(wire) - FRAME.size
+    want = pb.SessionRequest(**{field: header})
+    getattr(want, field).data = b"".join(views)
+    assert pb.SessionRequest.FromString(wire[FRAME.size:]) == want
+    assert not header.data  # the caller's header is left as it was

@@ -570,10 +570,10 @@ class ParameterServerClient:
         return self._weights(header, buf)
 
     def _header(self, version: int, specs: list[Spec], views: list[memoryview], *, reward: float, loss: float,
-                num_samples: int, kind: str, env_steps: int, metrics: Mapping[str, float] | None = None,
-                session: bool = False) -> pb.PushHeader:
-        """The push's header; on the same host the bytes go to shared memory, and small
-        pushes on a session travel inside it (servers with Session accept both)."""
+                num_samples: int, kind: str, env_steps: int,
+                metrics: Mapping[str, float] | None = None) -> pb.PushHeader:
+        """The push's header; on the same host the bytes go to shared memory (on a session, a
+        small push's bytes travel inside the header: `_send_push`)."""
         header = pb.PushHeader()
         header.CopyFrom(self._layout_header(specs))  # the specs, built once per layout
         header.worker_id, header.version = self.worker_id, int(version)
@@ -584,8 +584,6 @@ class ParameterServerClient:
         header.total_bytes = sum(len(v) for v in views)
         if self._shm_ok and self._claim_segment() and self._stage_in_shm(views):
             header.shm.name, header.shm.offset, header.shm.length = self._push_segment.name, 0, header.total_bytes
-        elif session and header.total_bytes <= INLINE_LIMIT:
-            header.data = b"".join(views)
         return header
 
     def _layout_header(self, specs: list[Spec]) -> pb.PushHeader:
@@ -631,8 +629,19 @@ class ParameterServerClient:
             return False
 
     def _send_push(self, sess: Session, field: str, header: pb.PushHeader, views: list[memoryview]) -> None:
-        sess.send(pb.SessionRequest(**{field: header}))
-        if not (header.HasField("shm") or header.data):
+        """A push on a session: the header alone (shared memory), with the bytes inside it
+        (up to INLINE_LIMIT: one message; servers with Session accept both), or followed by
+        data messages."""
+        if header.HasField("shm"):
+            sess.send(pb.SessionRequest(**{field: header}))
+        elif header.total_bytes <= INLINE_LIMIT:
+            if isinstance(sess, SocketSession):
+                sess.send_with_data(field, header, views)  # the bytes go from the tensors to the socket
+            else:
+                header.data = b"".join(views)
+                sess.send(pb.SessionRequest(**{field: header}))
+        else:
+            sess.send(pb.SessionRequest(**{field: header}))
             sess.send(*iter_chunks(views, self.chunk_bytes))
 
     def _push_result(self, r: pb.PushResponse) -> PushResult:
@@ -655,7 +664,7 @@ class ParameterServerClient:
                     metrics=metrics)
 
         def in_session(sess: Session) -> PushResult:
-            self._send_push(sess, "push", self._header(version, specs, views, **meta, session=True), views)
+            self._send_push(sess, "push", self._header(version, specs, views, **meta), views)
             return self._push_result(self._answer(sess, "ack"))
 
         def once() -> PushResult:
@@ -708,7 +717,7 @@ class ParameterServerClient:
         refusal: list[SessionRefused] = []
 
         def in_session(sess: Session) -> Weights:
-            self._send_push(sess, "exchange", self._header(version, specs, views, **meta, session=True), views)
+            self._send_push(sess, "exchange", self._header(version, specs, views, **meta), views)
             try:
                 done = self._answer(sess, "exchanged")
             except SessionRefused as e:

@@ -40,7 +40,12 @@ def parallel(n: int, fn: Callable[[int, int], object], min_n: int = PARALLEL_MIN
 def copy_bytes(dst: memoryview, src: memoryview) -> None:
     """dst[:] = src for two equally long byte views, on every core from PARALLEL_MIN float32
     elements' worth of bytes (8 MiB; a 3 MB copy split in two cost more in hand-offs than the
-    second core gave)."""
+    second core gave). Below that, one memoryview assignment: a single memcpy, where NumPy's
+    dispatch costs more than a small copy itself when its code is not in the cache (a 36 KB
+    copy once per round: 11 against 15 us)."""
+    if len(src) < PARALLEL_MIN * 4:
+        memoryview(dst).cast("B")[:] = memoryview(src).cast("B")
+        return
     d = np.frombuffer(dst, np.uint8)
     s = np.frombuffer(src, np.uint8)
     parallel(len(s), lambda lo, hi: np.copyto(d[lo:hi], s[lo:hi]), PARALLEL_MIN * 4)

@@ -29,7 +29,7 @@ import grpc
 
 from rlps.channel import MAX_MESSAGE_BYTES, tune_session_socket
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import chunk_decoder, data_header, data_length, encode_chunk
+from rlps.wire import varint, chunk_decoder, data_header, data_length, encode_chunk
 
 _END = object()
 #: How long one session stream may live; operations have their own, shorter deadlines.
@@ -204,6 +204,24 @@ def _parts(messages) -> list:
     return parts
 
 
+_DATA_FIELD = pb.PushHeader.DESCRIPTOR.fields_by_name["data"].number
+
+
+def with_data(field: str, header: pb.PushHeader, views) -> list:
+    """The frame of SessionRequest{field: header} with header.data set to the concatenated
+    `views`, as buffers for sendmsg: protobuf serializes the header, and its data field
+    follows as a tag, a length and the views themselves. Parsers accept a message's fields
+    in any order, so this is the message protobuf would write (tests/test_session.py checks
+    that it parses to the same), minus three copies of the payload (the join, the
+    SessionRequest's copy of the header, its serialization)."""
+    n = sum(len(v) for v in views)
+    head = header.SerializeToString()
+    data = varint(_DATA_FIELD << 3 | 2) + varint(n)
+    body = len(head) + len(data) + n
+    outer = varint(pb.SessionRequest.DESCRIPTOR.fields_by_name[field].number << 3 | 2) + varint(body)
+    return [FRAME.pack(len(outer) + body) + outer + head + data, *views]
+
+
 def tcp_host(target: str) -> str | None:
     """The host part of a gRPC target ("host:port", "dns:///host:port", "ipv4:a:p,b:p",
     "[::1]:p"), to reach the server's session port on the same host; None for a Unix
@@ -278,7 +296,9 @@ class SocketSession:
 
     def send(self, *messages) -> None:
         """Frames for the messages; a data chunk (bytes, memoryview) goes out without a copy."""
-        parts = _parts(messages)
+        self._send_parts(_parts(messages))
+
+    def _send_parts(self, parts: list) -> None:
         try:
             while parts:
                 sent = self._sock.sendmsg(parts[:512])  # IOV_MAX is 1024 on Linux
@@ -292,6 +312,11 @@ class SocketSession:
                         sent = 0
         except OSError:
             raise self._broken() from None
+
+    def send_with_data(self, field: str, header: pb.PushHeader, views) -> None:
+        """SessionRequest{field: header} with header.data the concatenation of `views`,
+        written without copying them (`with_data`)."""
+        self._send_parts(with_data(field, header, views))
 
     def _recv(self, view: memoryview) -> int:
         try:

@@ -189,7 +189,8 @@ def split(specs: Sequence[Spec], buffer: bytes | bytearray | memoryview) -> dict
 _DATA_TAG = 0x12
 
 
-def _varint(n: int) -> bytes:
+def varint(n: int) -> bytes:
+    """n as a protobuf varint (little-endian base-128)."""
     out = bytearray()
     while True:
         b = n & 0x7F
@@ -205,16 +206,19 @@ class Encoded:
     """A message already serialized (e.g. once per released version for every puller):
     encode_chunk sends its bytes as they are."""
 
-    __slots__ = ("data",)
+    __slots__ = ("data", "framed")
 
     def __init__(self, data: bytes):
         self.data = data
+        #: The same bytes framed for a socket session, built by the first session that writes
+        #: them: every worker of a released version gets the same answer, framed once.
+        self.framed: bytes | None = None
 
 
 def data_header(n: int) -> bytes:
     """The bytes before a data chunk's payload of n bytes: the tag of the `data` field (2,
     length-delimited) and the length. The same in PushChunk and SessionResponse (field 2)."""
-    return b"\x12" + _varint(n)
+    return b"\x12" + varint(n)
 
 
 def data_length(head) -> tuple[int, int] | None:
