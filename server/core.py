@@ -377,17 +377,29 @@ class ParameterServerCore:
         return r.version, r.specs, r.view
 
     def _announce_release(self) -> None:
-        """Answer the waiters that can answer now (`released_version`'s at_release), then wake all."""
+        """Answer the waiters that can answer now (`released_version`'s at_release), then wake all.
+
+        Every answer is prepared and counted (its metrics) first and then all are written back
+        to back: each socket write runs the kernel's network path, after which the next
+        answer's Python and Prometheus code would run with cold caches again (8 answers of a
+        9k round: about 50 us each interleaved)."""
         released = self.model.released
+        sends = []
         for waiter in [w for w in self._waiters if self._released_for(w.min_version)]:
             del self._waiters[waiter]
             try:
                 send = waiter.at_release(released)
                 if send is not None:
                     waiter.answered = True
-                    self.metrics.pull_bytes.inc(len(released.view))  # counted before it is sent
-                    send()
+                    sends.append(send)
             except Exception:  # never stop a release over one answer
+                log.exception("answering a waiter at the release failed")
+        if sends:
+            self.metrics.pull_bytes.inc(len(sends) * len(released.view))  # counted before they are sent
+        for send in sends:
+            try:
+                send()
+            except Exception:
                 log.exception("answering a waiter at the release failed")
         event, self._release_event = self._release_event, asyncio.Event()
         event.set()
@@ -947,7 +959,7 @@ class ParameterServerCore:
         # Async: a scored rule weighs the push against the window of the latest pushes' scores.
         window = list(self._window) if self.asynchronous and self.rule.scored else scores
         alpha, beta = self.rule.coefficients(window, self.h)
-        weights = alpha * np.asarray(scores, np.float64) + beta
+        weights = [alpha * s + beta for s in scores]  # as NumPy's float64 would compute each
         # A buffered rule's (effective weights, discarded fractions), set by _step.
         self._robust = None
         round_steps = sum(a.env_steps for a in arrivals)
@@ -966,7 +978,7 @@ class ParameterServerCore:
             self.model.release()
         now = time.monotonic()
         self.metrics.optimizer_step.observe(now - t0)
-        discarded = np.zeros(len(arrivals))
+        discarded = [0.0] * len(arrivals)
         if self._robust is not None:
             weights, discarded = self._robust
         record = self._record(arrivals, weights, discarded, now, round_steps)
@@ -1021,7 +1033,7 @@ class ParameterServerCore:
                           "be prepared; the latest checkpoint on disk is older", self.model.version)
             return None
 
-    def _record(self, arrivals: list[Arrival], weights: np.ndarray, discarded: np.ndarray, now: float,
+    def _record(self, arrivals: list[Arrival], weights: Sequence[float], discarded: Sequence[float], now: float,
                 round_steps: int) -> RoundRecord:
         self.last_round = [
             WorkerWeight(worker_id=a.member.worker_id, worker_index=a.member.index, weight=float(w),

@@ -130,9 +130,9 @@ class Model:
             # Check everything before touching the model: each push was finite, but their
             # sum can still overflow the tensor's dtype (float16).
             if update is None:
-                update = {s.name: self._update_tensors[s.name].to(t.dtype) for s, t in params}
+                update = {s.name: _as_dtype(self._update_tensors[s.name], t.dtype) for s, t in params}
             else:
-                update = {s.name: torch.from_numpy(update[s.name]).to(t.dtype) for s, t in params}
+                update = {s.name: _as_dtype(torch.from_numpy(update[s.name]), t.dtype) for s, t in params}
             incs = {n: torch.from_numpy(np.asarray(v)).to(self.tensors[n].dtype).reshape(self.tensors[n].shape)
                     for n, v in statistics.items()}
             bad = [n for n, u in (*(() if finite else update.items()), *incs.items()) if not _finite(u)]
@@ -204,6 +204,11 @@ def optimizer_step(optimizer: torch.optim.Optimizer, grads: Sequence[torch.Tenso
     optimizer.step()
     for p in params:
         p.grad = None
+
+
+def _as_dtype(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """t in `dtype`: itself when it is already (a call through torch's dispatcher saved per round)."""
+    return t if t.dtype == dtype else t.to(dtype)
 
 
 def _one_cpu_dtype(params: Sequence[torch.Tensor]) -> bool:
