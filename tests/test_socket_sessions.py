@@ -699,3 +699,34 @@ def test_the_read_ahead_gives_every_frame_exactly_whatever_the_sizes_and_the_pie
     finally:
         s.close()
         b.close()
+
+
+def test_a_session_reads_any_sequence_of_frames_whatever_the_reads_return():
+    """Answers of every size (inside the read-ahead buffer, across its end, longer than it) and
+    data messages, written in pieces of awkward sizes: each comes back whole and in order, a
+    data message's bytes intact after the next read (the buffer they were read into is reused)."""
+    ours, theirs = socket.socketpair()
+    sess = SocketSession(ours, None, Watchdog())
+    assert read_frame(theirs) == b""  # the token frame
+    sizes = [10, 40_000, 70_000, 5, 65_530, 3, 0, 65_536, 1]
+    wants, wire = [], b""
+    for i, n in enumerate(sizes):
+        msg = pb.SessionResponse(weights=pb.PullHeader(version=i, data=bytes([i % 251]) * n))
+        wants.append(msg)
+        wire += frame(msg.SerializeToString())
+        payload = bytes(range(256)) * (n // 256 + 1)
+        wants.append(payload[:n + 1])
+        wire += frame(data_header(n + 1) + payload[:n + 1])
+
+    def write():
+        for pos in range(0, len(wire), 9_999):
+            theirs.sendall(wire[pos:pos + 9_999])
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    got = [sess.recv() for _ in wants]
+    writer.join()
+    for g, w in zip(got, wants):
+        assert (bytes(g) == w) if isinstance(w, bytes) else (g == w)
+    sess.close()
+    theirs.close()

@@ -464,8 +464,9 @@ class ParameterServerClient:
 
     def _read_weights(self, sess: Session, header: pb.PullHeader) -> Weights:
         """The weights a header announces: inline, from shared memory, or the data messages after it."""
-        if header.total_bytes and header.data:
-            return self._weights(header, bytearray(header.data))  # writable arrays, like every pull
+        data = header.data if header.total_bytes else b""  # each read of the field is a copy
+        if data:
+            return self._weights(header, bytearray(data))  # writable arrays, like every pull
         if header.HasField("shm"):
             got = self._read_shm(header)
             if got is not None:

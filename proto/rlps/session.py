@@ -204,7 +204,9 @@ def _parts(messages) -> list:
     return parts
 
 
-_DATA_FIELD = pb.PushHeader.DESCRIPTOR.fields_by_name["data"].number
+#: The tags of PushHeader.data and of the SessionRequest fields a push travels in (length-delimited).
+_DATA_TAG = varint(pb.PushHeader.DESCRIPTOR.fields_by_name["data"].number << 3 | 2)
+_FIELD_TAGS = {f: varint(pb.SessionRequest.DESCRIPTOR.fields_by_name[f].number << 3 | 2) for f in ("push", "exchange")}
 
 
 def with_data(field: str, header: pb.PushHeader, views) -> list:
@@ -216,9 +218,9 @@ def with_data(field: str, header: pb.PushHeader, views) -> list:
     SessionRequest's copy of the header, its serialization)."""
     n = sum(len(v) for v in views)
     head = header.SerializeToString()
-    data = varint(_DATA_FIELD << 3 | 2) + varint(n)
+    data = _DATA_TAG + varint(n)
     body = len(head) + len(data) + n
-    outer = varint(pb.SessionRequest.DESCRIPTOR.fields_by_name[field].number << 3 | 2) + varint(body)
+    outer = _FIELD_TAGS[field] + varint(body)
     return [FRAME.pack(len(outer) + body) + outer + head + data, *views]
 
 
@@ -356,8 +358,27 @@ class SocketSession:
         self._read_into(memoryview(buf))
         return buf
 
+    def _take(self, n: int) -> memoryview | None:
+        """The next n bytes as a view of the read-ahead buffer, valid until the next read (no
+        copy: an answer of a small model is parsed where it was received); None when n is
+        more than the buffer holds."""
+        if n > READ_AHEAD:
+            return None
+        if self._lo == self._hi:
+            self._lo = self._hi = 0
+        if self._hi - self._lo < n:
+            if self._lo + n > READ_AHEAD:  # no room after the unread bytes: move them to the front
+                k = self._hi - self._lo
+                self._ahead[:k] = self._ahead[self._lo:self._hi]
+                self._lo, self._hi = 0, k
+            while self._hi - self._lo < n:
+                self._hi += self._recv(self._ahead[self._hi:])
+        view = self._ahead[self._lo:self._lo + n]
+        self._lo += n
+        return view
+
     def _length(self) -> int:
-        n, = FRAME.unpack(self._read(FRAME.size))
+        n, = FRAME.unpack_from(self._take(FRAME.size))
         if n > MAX_MESSAGE_BYTES:
             self.close()
             raise _Failed(grpc.StatusCode.RESOURCE_EXHAUSTED, f"a frame of {n} bytes from the server is over the "
@@ -376,13 +397,18 @@ class SocketSession:
 
     def recv(self):
         """The next answer: a SessionResponse, or a memoryview for a data message."""
-        return self._message(self._read(self._length()))
+        n = self._length()
+        view = self._take(n)
+        msg = self._message(self._read(n) if view is None else view)
+        if view is not None and isinstance(msg, memoryview):
+            msg = memoryview(bytes(msg))  # a data message's bytes must outlive the read-ahead buffer
+        return msg
 
     def recv_into(self, dst: memoryview):
         """The next answer; a data message's bytes are read straight into `dst` (no copy) and
         their count returned. Anything else is returned as recv() would."""
         n = self._length()
-        head = self._read(min(n, 11))
+        head = bytes(self._take(min(n, 11)))
         parsed = data_length(head)
         if parsed is None or parsed[0] + parsed[1] != n or parsed[0] > len(dst):
             return self._message(head + self._read(n - len(head)))
