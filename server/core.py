@@ -55,13 +55,13 @@ import numpy as np
 from rlps import shm
 from rlps.server import errors
 from rlps.server.metrics import ServerMetrics
-from rlps.server.model import Model, as_numeric as _numeric, torch_threads
+from rlps.server.model import Model, torch_threads
 from rlps.server.records import (Ack, Joined, RoundRecord, Status, WorkerStatus, WorkerWeight, check_metrics,
                                  mean_metrics)
 from rlps.server.released import Released
 from rlps.server.rules import Robust, Update, make_rule
-from rlps.server.sums import (BufferTooLarge, RoundBuffer, RoundSums, Run, all_finite, checked_norm, clip_scale,
-                              plan, push_norm)
+from rlps.server.sums import (BufferTooLarge, RoundBuffer, RoundSums, Run, all_finite, as_numeric as _numeric,
+                              checked_norm, clip_scale, plan, push_norm)
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
 

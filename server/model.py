@@ -17,7 +17,7 @@ from torch.optim.adam import adam as _adam
 from torch.optim.sgd import sgd as _sgd
 
 from rlps.server.released import Released, ReleasedStore
-from rlps.server.sums import all_finite, as_numeric  # noqa: F401 (as_numeric re-exported)
+from rlps.server.sums import all_finite
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
