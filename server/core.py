@@ -704,12 +704,12 @@ class ParameterServerCore:
     async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes], declared: int,
                        buffer: bytearray | None) -> memoryview:
         """Stream a payload into a staging buffer (its length checked); nothing is folded yet.
-        A payload that came inside its header (`_Inline`, no buffer) is checked where it is."""
+        A payload that came inside its header (`_Inline`) is checked where it is: no buffer."""
         total = sum(s.nbytes for s in specs)
         if declared and declared != total:
             raise errors.InvalidUpdate(
                 f"total_bytes {declared} does not match the tensors' shapes ({total} bytes)", "wrong_length")
-        if buffer is None:
+        if isinstance(data, _Inline):
             payload = data.payload
             _check_chunk(len(payload), 0, total)
             await data.no_chunks()

@@ -29,7 +29,7 @@ import grpc
 
 from rlps.channel import MAX_MESSAGE_BYTES, tune_session_socket
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import varint, chunk_decoder, data_header, data_length, encode_chunk
+from rlps.wire import chunk_decoder, data_header, data_length, encode_chunk, varint
 
 _END = object()
 #: How long one session stream may live; operations have their own, shorter deadlines.
