@@ -10,7 +10,9 @@ are ordinary `rlps worker` processes, exactly as in a cluster. The run folder
     checkpoints/       the server's checkpoints (safetensors)
     final.safetensors  the last weights, optimizer state and settings
     reward_curve.png   mean reward per round against environment steps
-    done.json          why and when the run stopped (written last)
+    done.json          why and when the run stopped (written last): round, env steps and
+                       running reward at the stop; rounds_applied, the last version
+                       applied (rounds can close while the workers stop)
     tb/                TensorBoard event files (--tensorboard; '' or --no-tensorboard: none)
     worker-<i>.log     each worker's output
 
@@ -130,7 +132,8 @@ class Run:
         self.recent: collections.deque[float] = collections.deque(maxlen=max(1, args.target_window))
         self.stop = threading.Event()
         self.reason = ""
-        self.last: RoundRecord | None = None
+        self.last: RoundRecord | None = None  # the last round applied (rounds close while workers stop)
+        self.verdict: tuple[RoundRecord | None, float | None, float] | None = None  # at the stop
         self.t0 = time.monotonic()
         self.procs: list[subprocess.Popen] = []
         self.progress = None
@@ -139,6 +142,8 @@ class Run:
     # ------------------------------------------------------------ round events
     def on_round(self, r: RoundRecord) -> None:
         self.last = r
+        if self.stop.is_set():  # applied while the workers stop: logged, but the verdict stands
+            return
         # One entry per rollout, not per epoch; a3c/impala push per segment and say how many
         # episodes ended in it ("episodes"): a push that finished none repeats the last reward.
         fresh = r.metrics["episodes"] > 0 if "episodes" in r.metrics else r.round_env_steps > 0
@@ -167,8 +172,11 @@ class Run:
         return min(1.0, max(parts)) * 1000
 
     def _finish(self, reason: str) -> None:
+        """Fix the verdict once: the round, running reward and time at which the run stopped."""
         if not self.stop.is_set():
             self.reason = reason
+            running = sum(self.recent) / len(self.recent) if self.recent else None
+            self.verdict = (self.last, running, time.monotonic() - self.t0)
             self.stop.set()
 
     # ------------------------------------------------------------------- run
@@ -259,16 +267,19 @@ class Run:
             print(f"reward curve not written: {e}", file=sys.stderr)
         from rlps.experiments.store import complete_reason  # the one rule of a finished run
 
-        r = self.last
+        r, running, seconds = self.verdict or (self.last, None, time.monotonic() - self.t0)
         solved = self.reason.startswith("target")
         # complete: the run ended by its own rule (target or a budget), not by a signal or dead
         # workers. `rlps experiment` skips, and `rlps report` uses, only runs whose done.json says so.
         complete = complete_reason(self.reason)
+        # rounds, env_steps, rewards, seconds: at the stop. rounds_applied: the last version the
+        # server applied (rounds that closed while the workers stopped; final.safetensors may hold it).
         done = {"name": self.name, "reason": self.reason, "complete": complete, "solved": solved,
-                "seconds": time.monotonic() - self.t0,
+                "seconds": seconds,
                 "rounds": r.version if r else 0, "env_steps": r.env_steps if r else 0,
                 "final_reward_mean": r.reward_mean if r else None,
-                "running_reward": sum(self.recent) / len(self.recent) if self.recent else None,
+                "running_reward": running,
+                "rounds_applied": self.last.version if self.last else 0,
                 "target_reward": self.target, "worker_exit_codes": [p.returncode for p in self.procs]}
         tmp = self.dir / "done.json.tmp"  # written last, and atomically: it is the run's verdict
         tmp.write_text(json.dumps(done, indent=2))

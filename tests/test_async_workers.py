@@ -58,7 +58,10 @@ def test_learns_cartpole_in_async_mode(tmp_path, algo):
     if algo == "impala":
         assert all("approx_kl" in r["metrics"] and "clipfrac" in r["metrics"] for r in rows)
     # The stop rule counted finished episodes, not pushes: the last 10 pushes that ended one.
-    fresh = [r["reward_mean"] for r in rows if r["metrics"].get("episodes", 0) > 0][-10:]
+    # Pushes applied while the workers stopped are logged after the verdict's version.
+    assert rows[-1]["version"] == done["rounds_applied"] >= done["rounds"]
+    fresh = [r["reward_mean"] for r in rows
+             if r["metrics"].get("episodes", 0) > 0 and r["version"] <= done["rounds"]][-10:]
     assert np.mean(fresh) == pytest.approx(done["running_reward"]) and np.mean(fresh) >= 195
 
 

@@ -56,3 +56,34 @@ def test_cartpole_learns_through_the_server(tmp_path):
                           "--max-rounds", "400")
     assert done["solved"], done
     assert done["running_reward"] >= 195 and done["rounds"] <= 400
+
+
+def test_the_verdict_is_the_moment_the_run_stopped(tmp_path):
+    """Rounds still close while the workers stop (async pushes above all); they are logged and
+    applied, but done.json keeps the round, running reward and verdict of the stop."""
+    import argparse
+
+    from rlps.cli import train as train_cli
+    from rlps.server.records import RoundRecord
+
+    p = argparse.ArgumentParser()
+    train_cli.add_arguments(p)
+    run = train_cli.Run(p.parse_args(["--run-dir", str(tmp_path / "run"), "--target-reward", "195",
+                                      "--target-window", "3", "--no-progress"]))
+    run.dir.mkdir(parents=True)
+
+    def rnd(version: int, reward: float) -> RoundRecord:
+        return RoundRecord(round=version - 1, version=version, time=0.0, wall=0.0, env_steps=100 * version,
+                           round_env_steps=100, reward_mean=reward, loss_mean=0.0, aggregator="sum")
+
+    for v, reward in enumerate([10.0, 190.0, 200.0, 210.0], start=1):
+        run.on_round(rnd(v, reward))
+    assert run.stop.is_set() and run.reason.startswith("target reward 195")
+    for v in (5, 6, 7):  # after the stop: low rewards that would pull the running mean under 195
+        run.on_round(rnd(v, 0.0))
+    run._finish("interrupted")  # a later reason does not replace the verdict either
+    assert run._write_results(None) == 0
+    done = json.loads((run.dir / "done.json").read_text())
+    assert done["solved"] and done["complete"]
+    assert done["running_reward"] == pytest.approx(200.0) and done["rounds"] == 4 and done["env_steps"] == 400
+    assert done["final_reward_mean"] == 210.0 and done["rounds_applied"] == 7
