@@ -26,6 +26,7 @@ script this file is the long run:
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
 import random
@@ -365,6 +366,8 @@ class Call:
     push: tuple[str, int] | None = None  # (worker id, version) for pushes
     content: "Accepted | None" = None  # what the push carries, when it is a valid update
     uncertain_push: bool = False  # a push whose fate the client may not learn (deadline, cancel)
+    #: code -> the rlps-reasons a refusal with that code may carry (codes not listed: any)
+    reasons: dict[C, set[str]] | None = None
 
 
 @dataclass
@@ -453,6 +456,7 @@ class Harness:
         self.dup_acks: list[tuple[str, int]] = []
         self.rejects: Counter = Counter()  # server-side refusals the callers saw, by reason
         self.maybe_rejects: Counter = Counter()  # refusals the server may or may not have counted
+        self._lock = threading.Lock()  # pool threads note client fallbacks (the shm_* keys above)
         self.push_ok = 0
         self.known_bugs: Counter = Counter()
         self.maybe_any_reject = 0
@@ -511,10 +515,11 @@ class Harness:
 
     # ---------------------------------------------------------------- calls
     def submit(self, method: str, what: str, fn, deadline: float, expect=None, on_done=None, push=None,
-               linger: float | None = None, uncertain_push: bool = False, content=None) -> Call:
+               linger: float | None = None, uncertain_push: bool = False, content=None,
+               reasons: dict[C, set[str]] | None = None) -> Call:
         self.calls += 1
         call = Call(method, what, self.pool.submit(_outcome, fn), time.monotonic(), deadline,
-                    set(expect) if expect is not None else None, on_done, push, content, uncertain_push)
+                    set(expect) if expect is not None else None, on_done, push, content, uncertain_push, reasons)
         self.pending.append(call)
         try:
             call.future.result(timeout=deadline + DEADLINE_SLACK if linger is None else linger)
@@ -558,6 +563,9 @@ class Harness:
         elif call.expect is not None and out.code not in call.expect:
             self.violations.append(f"{call.what}: got {out.code.name} ({out.reason}: {out.details[:200]}), "
                                    f"expected {sorted(c.name for c in call.expect)}")
+        elif call.reasons and out.reason not in call.reasons.get(out.code, {out.reason}):
+            self.violations.append(f"{call.what}: {out.code.name} with reason {out.reason!r} ({out.details[:200]}), "
+                                   f"expected {sorted(call.reasons[out.code])}")
         if elapsed > call.deadline + DEADLINE_SLACK and not call.future.done():
             self.violations.append(f"{call.what}: took {elapsed:.2f} s, deadline {call.deadline} s")
         if out.reason:
@@ -676,8 +684,8 @@ class Harness:
             expect.add(C.DEADLINE_EXCEEDED)  # the round may not close within the exchange's 1.5 s
 
             def fn():
-                w = c.exchange(v, g, reward=1.0, loss=loss, num_samples=1, timeout=1.5)
-                return w
+                return self._noting_fallback(c, lambda: c.exchange(v, g, reward=1.0, loss=loss, num_samples=1,
+                                                                   timeout=1.5))
 
             def done(code, w, reason):
                 if code == C.OK:
@@ -691,8 +699,22 @@ class Harness:
                         uncertain_push=True, content=content)
             return
         self.submit("PushGradient", f"push {name} v{v}",
-                    lambda: c.push(v, g, reward=1.0, loss=loss, num_samples=1), 5, expect,
+                    lambda: self._noting_fallback(c, lambda: c.push(v, g, reward=1.0, loss=loss, num_samples=1)),
+                    5, expect,
                     self._ack((wid, v), content, f"push {name} v{v}"), push=(wid, v), linger=0.05, content=content)
+
+    def _noting_fallback(self, c: ParameterServerClient, call):
+        """Run a client call; if the client fell back from shared memory on the way (a Join
+        under its name without the probe, from join_odd, took the path away), the server
+        counted a refusal that the client answered itself: up to one such reason more."""
+        before = c._shm_ok
+        try:
+            return call()
+        finally:
+            if before and not c._shm_ok:
+                with self._lock:
+                    self.maybe_rejects["shm_not_negotiated"] += 1
+                    self.maybe_rejects["shm_unavailable"] += 1
 
     def _wait_pushes_of(self, wid: str) -> None:
         end = time.monotonic() + 15
@@ -838,11 +860,15 @@ class Harness:
                 self._ack(key, content, f"raw push {mutation}")(c, ack, r)
             elif c == C.OK and not ack.duplicate:
                 self.violations.append(f"raw push {mutation}: accepted as a new push")
+        # The refusal names the mutation (rlps-reason), except where the round moved meanwhile.
+        reasons = {code: {reason}} if reason is not None and code != C.OK else {}
         if mutation in _AFTER_VERSION or mutation in ("future_version", "stale_version"):
             expect |= {C.FAILED_PRECONDITION}  # the round closed while the call was in flight
+            reasons[C.FAILED_PRECONDITION] = reasons.get(C.FAILED_PRECONDITION, set()) | {"stale_version",
+                                                                                          "future_version"}
         self.submit("PushGradient", f"raw push {mutation} ({wid} v{hdr.version})",
                     self._raw_push_call(frames, metadata, timeout, hold, cancel), timeout, expect, done,
-                    push=key, linger=0.3 if busy else None, content=content)
+                    push=key, linger=0.3 if busy else None, content=content, reasons=reasons)
 
     def pull(self, name: str, offset: int, deadline: float = 0.3, raw: bool = False) -> None:
         """A pull for the open version + offset, with a short deadline (future ones time out)."""
@@ -1178,8 +1204,14 @@ class Harness:
     def _check_counts(self, st) -> None:
         m = self.scrape()
         self.check_calls += 1
-        if m.get("rlps_rounds_total", 0) != st.version:
-            self.violations.append(f"rlps_rounds_total {m.get('rlps_rounds_total')} != version {st.version}")
+        rounds = m.get("rlps_rounds_total", 0)
+        if rounds != st.version:
+            # A round may close by its timer between the status call and the scrape: the
+            # counter must lie between the version before and the version after the scrape.
+            after = self.stub.GetStatus(pb.StatusRequest(), timeout=10, metadata=AUTH).version
+            if not st.version <= rounds <= after:
+                self.violations.append(f"rlps_rounds_total {rounds:g} not within the versions {st.version} "
+                                       f"(before the scrape) and {after} (after it)")
         reasons = {k.split("reason=", 1)[1].rstrip("}"): v for k, v in m.items()
                    if k.startswith("rlps_rejected_requests_total{")}
         want = Counter(self.rejects)
@@ -1255,7 +1287,10 @@ class Harness:
     def report(self) -> dict:
         return {"calls": self.calls, "check_calls": self.check_calls, "steps": self.steps,
                 "codes": dict(sorted(self.codes.items())), "violations": len(self.violations),
-                "violation_messages": self.violations[:50], "rounds": self.shadow.version,
+                "violation_messages": self.violations[:50],
+                # each distinct message once, with its count (a check that fails repeats its message)
+                "distinct_violations": collections.Counter(self.violations).most_common(50),
+                "rounds": self.shadow.version,
                 "accepted_pushes": len(self.accepted), "rejections": dict(sorted(self.rejects.items())),
                 "rounds_step_failed": self.step_failed, "known_bugs_hit": dict(self.known_bugs),
                 "rss_bytes": [{"calls": c, "rss": r} for c, r in self.rss]}
