@@ -25,7 +25,7 @@ from rlps.worker.envs import make_env, seed_env
 from rlps.worker.impala import impala_update
 from rlps.worker.nets import build_policy
 from rlps.worker.ppo import EnvState, PPOConfig, collect_rollout
-from conftest import clients, model, scrape, wait_for_line, weights_bytes
+from conftest import clients, scrape, wait_for_line, weights_bytes
 
 
 def train(tmp_path: Path, *args: str, timeout: int = 300) -> tuple[Path, dict, subprocess.CompletedProcess]:

@@ -21,12 +21,12 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 try:
-    from rlps.experiments import grid as gridmod, paper, procs, scheduler, store
+    from rlps.experiments import grid as gridmod, paper, scheduler, store
 
     MODULE = "rlps.experiments"
 except ImportError:  # before pyproject maps rlps.experiments -> experiments/
     sys.path.insert(0, str(REPO))
-    from experiments import grid as gridmod, paper, procs, scheduler, store  # type: ignore[no-redef]
+    from experiments import grid as gridmod, paper, scheduler, store  # type: ignore[no-redef]
 
     MODULE = "experiments"
 

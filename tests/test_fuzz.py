@@ -290,13 +290,22 @@ def test_a_push_cut_short_by_an_oversized_message_is_refused_and_changes_nothing
 def test_push_that_fails_with_resource_exhausted_is_not_counted(token_server):
     s, ch = token_server
     init, a, stub, b = _client_and_raw_member(s, ch)
+
+    def pushes_handled() -> float:  # PushGradient calls the server has finished, any code
+        return sum(x.value for m in s.core.metrics.registry.collect() if m.name == "rlps_grpc_requests"
+                   for x in m.samples if x.name.endswith("_total") and x.labels.get("method") == "PushGradient")
+
     a.push(0, fuzz.grads_for(0, "a", 0))
+    before = pushes_handled()
     hdr = pb.PushHeader(worker_id=b.worker_id, version=0, kind=pb.GRADIENT, tensors=fuzz.layout_specs(init))
     msgs = [pb.PushChunk(header=hdr), pb.PushChunk(data=fuzz.payload(init)), pb.PushChunk(data=bytes(9 << 20))]
     with pytest.raises(grpc.RpcError) as e:
         stub.PushGradient(iter(msgs), timeout=5, metadata=fuzz.AUTH)
     assert e.value.code() == C.RESOURCE_EXHAUSTED
-    time.sleep(0.5)
+    deadline = time.monotonic() + 10  # until the server's handler of that call has ended
+    while pushes_handled() == before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert pushes_handled() == before + 1
     st = stub.GetStatus(pb.StatusRequest(), timeout=5, metadata=fuzz.AUTH)
     a.close()
     assert {w.worker_id: w.pushes for w in st.workers}[b.worker_id] == 0
