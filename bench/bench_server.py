@@ -14,7 +14,9 @@
 2. barrier: overhead for the paper's small network (~9k parameters) with 8
    workers, from the moment the last worker starts its push until every worker
    holds the new weights; push + pull and exchange (one Session message each
-   way), 8 client threads in one process and 8 worker processes.
+   way), 8 client threads in one process and 8 worker processes. Every row runs
+   --passes times (default 3), the rows interleaved: the median of the passes'
+   medians, with their range (the machine's speed moves between runs minutes apart).
 3. memory: the server's peak memory (VmHWM) with a 40 MB model for k = 2 ... 256
    workers in ONE round (r-weighted, Adam) over TCP: all k push at once, then
    all k pull the new version at once. The clients run in up to --procs worker
@@ -456,20 +458,55 @@ def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int 
         server.close()
 
 
-def run_barrier(rounds: int) -> None:
+def cpu_ticks() -> tuple[int, int]:
+    """(all, steal) CPU ticks of this machine since boot (/proc/stat; (0, 0) where there is none).
+    Steal is the time the hypervisor ran something else while one of our vCPUs wanted to run."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return 0, 0
+    return sum(v), v[7] if len(v) > 7 else 0
+
+
+def steal_percent(before: tuple[int, int], after: tuple[int, int]) -> float:
+    total = after[0] - before[0]
+    return 100.0 * (after[1] - before[1]) / total if total > 0 else float("nan")
+
+
+def run_barrier(rounds: int, passes: int) -> None:
+    """Every row `passes` times, the rows interleaved pass after pass: this machine's speed moves
+    between runs minutes apart by more than a row's distance to its goal, so each row is the
+    median of its passes' medians, beside their range, and every row saw the same phases."""
     print("\n== barrier overhead, 8 workers, 9k parameters, over TCP (the gRPC Session call, the TCP session"
           " port) and over the same-host path (shared memory and the local-session socket; last push starts"
-          " -> all 8 hold the new weights), ms")
-    print(f"  {'':40} {'push + pull':>20} {'exchange':>20}")
-    print(f"  {'':40} {'median':>9} {'p99':>10} {'median':>9} {'p99':>10}")
+          f" -> all 8 hold the new weights), ms; {rounds} rounds a pass, {passes} passes interleaved:"
+          " median of the passes' medians (their range), median of their p99s; steal: the share of the"
+          " machine's CPU time the hypervisor took while the row ran (median of its passes)")
     rows = [("8 client threads in one process", barrier_overhead),
             ("8 worker processes", barrier_overhead_processes)]
-    for label, fn in rows:
+    got: dict[tuple[str, str, bool], list[tuple[float, float]]] = {}
+    steal: dict[tuple[str, str], list[float]] = {}
+    for n in range(passes):
+        for label, fn in rows:
+            for path in PATHS:
+                for exchange in (False, True):
+                    before = cpu_ticks()
+                    got.setdefault((label, path, exchange), []).append(fn(rounds=rounds, exchange=exchange, path=path))
+                    steal.setdefault((label, path), []).append(steal_percent(before, cpu_ticks()))
+        print(f"  pass {n + 1} of {passes} done", flush=True)
+    print(f"  {'':40} {'push + pull':>28} {'exchange':>28}")
+    print(f"  {'':40} {'median (range)':>20} {'p99':>7} {'median (range)':>20} {'p99':>7} {'steal':>7}")
+    for label, _ in rows:
         for path in PATHS:
-            med, p99 = fn(rounds=rounds, path=path)
-            emed, ep99 = fn(rounds=rounds, exchange=True, path=path)
-            name = f"{label}, {path}"
-            print(f"  {name:40} {med:>9.2f} {p99:>10.2f} {emed:>9.2f} {ep99:>10.2f}", flush=True)
+            cells = []
+            for exchange in (False, True):
+                runs = got[(label, path, exchange)]
+                meds = [m for m, _ in runs]
+                span = f"({min(meds):.2f}-{max(meds):.2f})" if len(meds) > 1 else ""
+                cells.append(f"{statistics.median(meds):>7.2f} {span:>12} {statistics.median(p for _, p in runs):>7.2f}")
+            print(f"  {label + ', ' + path:40} {cells[0]} {cells[1]} {statistics.median(steal[(label, path)]):>6.1f}%",
+                  flush=True)
 
 
 # ------------------------------------------------------------------ memory
@@ -590,7 +627,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3, help="timed pushes and pulls per figure (throughput)")
     ap.add_argument("--k", default="2,8,32,64,256", help="worker counts (memory; sweep uses 2,32,256)")
     ap.add_argument("--procs", type=int, default=8, help="worker processes that drive the clients (memory)")
-    ap.add_argument("--quick", action="store_true", help="fewer barrier rounds (a smoke run)")
+    ap.add_argument("--quick", action="store_true", help="fewer barrier rounds and one pass (a smoke run)")
+    ap.add_argument("--passes", type=int, default=3, help="interleaved passes over the barrier rows (barrier)")
     ap.add_argument("--option", action="append", default=[], metavar="[server:|client:]KEY=VALUE",
                     help="override a gRPC option of rlps/channel.py (no prefix: both sides; VALUE '-': drop it,"
                          " i.e. gRPC's default)")
@@ -607,7 +645,7 @@ def main() -> None:
     if "throughput" in parts:
         run_throughput([int(s) for s in a.sizes.split(",")], a.reps)
     if "barrier" in parts:
-        run_barrier(30 if a.quick else 200)
+        run_barrier(30 if a.quick else 200, 1 if a.quick else a.passes)
     if "memory" in parts:
         run_memory(ks, a.procs)
     if "sweep" in parts:
