@@ -1,6 +1,6 @@
 """Parameter-server benchmarks, measured side by side in one run.
 
-    .venv/bin/python bench/bench_server.py                  # throughput, barrier, memory: about 10 minutes
+    .venv/bin/python bench/bench_server.py                  # throughput, barrier, memory: about 7-10 minutes
     .venv/bin/python bench/bench_server.py --only memory    # one part: throughput, barrier, memory or sweep
     .venv/bin/python bench/bench_server.py --only memory --k 2,256 --option server:grpc.http2.lookahead_bytes=4194304
 
