@@ -26,7 +26,6 @@ script this file is the long run:
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import os
 import random
@@ -1289,7 +1288,7 @@ class Harness:
                 "codes": dict(sorted(self.codes.items())), "violations": len(self.violations),
                 "violation_messages": self.violations[:50],
                 # each distinct message once, with its count (a check that fails repeats its message)
-                "distinct_violations": collections.Counter(self.violations).most_common(50),
+                "distinct_violations": Counter(self.violations).most_common(50),
                 "rounds": self.shadow.version,
                 "accepted_pushes": len(self.accepted), "rejections": dict(sorted(self.rejects.items())),
                 "rounds_step_failed": self.step_failed, "known_bugs_hit": dict(self.known_bugs),
