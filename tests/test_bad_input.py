@@ -295,3 +295,39 @@ def test_diagnostics_are_averaged_into_the_round_and_the_status(setup):
     workers = {w.worker_id: w for w in st.workers}
     assert all(w.pushes == 1 and w.times_dropped == 0 and 0 <= w.seconds_since_push < 60 for w in workers.values())
     assert st.uptime_seconds > 0
+
+
+@pytest.mark.parametrize("where", [0, 1_300_000, -1])
+@pytest.mark.parametrize("path", ["session", "grpc"])
+def test_a_large_push_with_a_bad_value_anywhere_is_refused_by_name(make_server, where, path):
+    """A push of 10 MB (streamed in chunks; above 4 MiB the check does not measure the norm): a
+    NaN in its first chunk, a middle one or its last value, over the TCP session or the gRPC
+    call, is refused by name, counted, and leaves the weights as they were; the same push made
+    good is taken."""
+    from rlps.client import RlpsClientError
+
+    s = make_server(workers=2)
+    init = {"w": np.zeros(2_500_000, np.float32), "b": np.zeros(3, np.float32)}
+    cs = clients(s, 2, init, shm=False)
+    before = weights_bytes(s)
+    bad = {"w": np.ones(2_500_000, np.float32), "b": np.ones(3, np.float32)}
+    bad["w"][where] = np.nan
+    if path == "session":
+        with pytest.raises(RlpsClientError) as e:
+            cs[0].push(0, bad)
+        code, details = e.value.code, e.value.details
+    else:
+        channel = grpc.insecure_channel(s.address)
+        stub = pb_grpc.ParameterServerStub(channel)
+        data = payload(bad)
+        with pytest.raises(grpc.RpcError) as e:
+            push(stub, header(init, worker=cs[0].worker_id), [data[i:i + (1 << 20)] for i in range(0, len(data), 1 << 20)])
+        code, details = e.value.code(), e.value.details()
+        channel.close()
+    assert code == C.INVALID_ARGUMENT and "tensor 'w' has non-finite values" in details
+    assert weights_bytes(s) == before
+    assert s.call(lambda: s.core.status().pushes_in_round) == 0
+    assert scrape(s)["rlps_rejected_requests_total{reason=non_finite}"] >= 1
+    bad["w"][where] = 1.0
+    assert not cs[0].push(0, bad).duplicate
+    assert s.call(lambda: s.core.status().pushes_in_round) == 1
