@@ -49,6 +49,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from procstat import cpu_ticks, steal_percent  # bench/procstat.py: this script's folder is on sys.path
 from rlps import ParameterServerClient, channel
 from rlps.server import listening_port
 
@@ -456,22 +457,6 @@ def barrier_overhead_processes(workers: int = 8, rounds: int = 200, params: int 
         return statistics.median(per_round), per_round[int(0.99 * (len(per_round) - 1))]
     finally:
         server.close()
-
-
-def cpu_ticks() -> tuple[int, int]:
-    """(all, steal) CPU ticks of this machine since boot (/proc/stat; (0, 0) where there is none).
-    Steal is the time the hypervisor ran something else while one of our vCPUs wanted to run."""
-    try:
-        with open("/proc/stat") as f:
-            v = [int(x) for x in f.readline().split()[1:9]]
-    except (OSError, ValueError):
-        return 0, 0
-    return sum(v), v[7] if len(v) > 7 else 0
-
-
-def steal_percent(before: tuple[int, int], after: tuple[int, int]) -> float:
-    total = after[0] - before[0]
-    return 100.0 * (after[1] - before[1]) / total if total > 0 else float("nan")
 
 
 def run_barrier(rounds: int, passes: int) -> None:
