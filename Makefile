@@ -65,6 +65,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_server.py
 	$(BIN)/python bench/bench_control.py
 	$(BIN)/python bench/bench_worker.py --learn --seeds 1 2 3 4 5 --budget 90
+	$(BIN)/python bench/bench_solve.py
 
 # Regenerate docs/results/<preset>/ (REPORT.md and its figures) from every experiment folder
 # docs/results/data/<preset>/ in the repository: the round logs alone, nothing else needed.

@@ -368,6 +368,16 @@ WORKER_CLIENT = Group("worker connection", (
     Flag("--quiet", False, "print only the start line"),
 ))
 
+def _presets() -> list[str]:
+    from rlps.worker.presets import NAMES
+
+    return list(NAMES)
+
+
+PRESET = Flag("--preset", "paper", "training settings: paper (the paper's PPO), tuned (the tuned family of --env, "
+                                   "see the table below) or a family by name; they set defaults, every flag given "
+                                   "wins", choices=_presets)
+
 #: PPOConfig field -> (flag, help, type). ``lr`` is --local-lr so that it never clashes
 #: with the server's --lr in ``rlps train``.
 PPO_FLAGS: dict[str, tuple[str, str, Callable[[str], Any] | None]] = {
@@ -389,6 +399,10 @@ PPO_FLAGS: dict[str, tuple[str, str, Callable[[str], Any] | None]] = {
     "lr": ("--local-lr", "learning rate of the worker's local Adam (FedAvg only; otherwise the server's --lr applies)",
            positive_float),
     "adam_eps": ("--adam-eps", "epsilon of the local Adam (FedAvg)", positive_float),
+    "envs": ("--envs", "N environments per worker, stepped together with one batched policy forward (a "
+                       "gymnasium VectorEnv; the rollout rule counts over all N)", positive_int),
+    "vector": ("--vector", "--envs > 1: sync steps the N envs in the worker's process; async in a subprocess "
+                           "each (for envs whose step is expensive, on hosts with spare cores)", None),
 }
 
 
@@ -400,9 +414,11 @@ def worker_training() -> Group:
     from rlps.worker.ppo import PPOConfig
 
     defaults = PPOConfig()
-    ppo = tuple(Flag(flag, getattr(defaults, f.name), help_, type=kind)
+    ppo = tuple(Flag(flag, getattr(defaults, f.name), help_, type=kind,
+                     choices=("sync", "async") if f.name == "vector" else None)
                 for f in dataclasses.fields(PPOConfig) for flag, help_, kind in [PPO_FLAGS[f.name]])
     return Group("worker training", (
+        PRESET,
         Flag("--env", "CartPole-v1", "gymnasium environment id"),
         Flag("--env-kwargs", "{}", 'JSON object of keyword arguments for gymnasium.make, e.g. \'{"continuous": true}\'',
              metavar="JSON"),
@@ -437,6 +453,13 @@ RUN = Group("run", (
                                "first", type=nonneg_int),
     Flag("--max-env-steps", 0, "environment-step budget over all workers (0: none)", type=nonneg_int),
     Flag("--max-seconds", 0.0, "wall-clock budget (0: none)", type=nonneg_float),
+    Flag("--eval-every", 0, "every N env steps (over all workers), pause the run and play --eval-episodes "
+                            "deterministic episodes with the current weights on an environment of its own; "
+                            "results in evals.jsonl (0: no evaluation)", type=nonneg_int),
+    Flag("--eval-episodes", 10, "episodes of one evaluation", type=positive_int),
+    Flag("--stop-rule", "train", "what --target-reward is checked against: train (the mean reward of the last "
+                                 "--target-window rollouts), eval (an evaluation's mean; needs --eval-every) or "
+                                 "both (each has reached it once)", choices=("train", "eval", "both")),
     Flag("--progress", True, "live progress view in the terminal"),
 ))
 
@@ -447,6 +470,7 @@ TB_IN_RUN_DIR = "<run-dir>/tb"
 #: metrics endpoint, checkpoints less often, and writes TensorBoard files into the run folder.
 #: These are its only defaults that differ from `rlps server`'s (RLPS_<DEST> still wins).
 TRAIN_DEFAULTS: dict[str, Any] = {
+    "preset": "tuned",
     "port": 0,
     "metrics_port": 0,
     "checkpoint_interval": 50,
@@ -474,6 +498,10 @@ HEALTH = Group("health", (
     Flag("--service", "", "service name to check ('' = the whole server)", env="RLPS_HEALTH_SERVICE"),
     Flag("--timeout", 3.0, "deadline in seconds", type=positive_float, env="RLPS_HEALTH_TIMEOUT"),
 ))
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Flag defaults in the help, and an epilog (a table) printed as written."""
 
 
 # --------------------------------------------------------------------------- config files
@@ -520,6 +548,30 @@ def config_defaults(path: str, flags: Mapping[str, Flag], what: str = "config") 
     if unknown:
         raise UsageError(f"{path}: unknown settings {', '.join(unknown)} (keys are flag names, e.g. max-rounds)")
     return {d: flags[d].convert(v, f"{path}: {k}") for d, (k, v) in values.items()}
+
+
+def preset_defaults(p: argparse.ArgumentParser, argv: Sequence[str], flags: Mapping[str, Flag]) -> None:
+    """--preset and --config as the parser's defaults, in this order of precedence: the command
+    line, then --config FILE, then RLPS_<FLAG>, then the preset's values for --env's family,
+    then the flags' own defaults."""
+    from rlps.worker.presets import resolve
+
+    pre = argparse.ArgumentParser(add_help=False)
+    for f in ("--config", "--preset", "--env"):
+        if f.lstrip("-") in flags:
+            pre.add_argument(f, default=None)
+    given, _ = pre.parse_known_args(list(argv))
+    config = config_defaults(given.config, flags) if getattr(given, "config", None) else {}
+    pick = lambda dest: getattr(given, dest, None) or config.get(dest) or p.get_default(dest)  # noqa: E731
+    values: dict[str, Any] = {}
+    if "preset" in flags:
+        try:
+            preset = resolve(str(pick("preset")), str(pick("env") or ""))
+        except ValueError as e:
+            raise UsageError(f"--preset: {e}") from None
+        values = {dest: v for dest, v in preset.values.items()
+                  if dest in flags and os.environ.get(flags[dest].env_var) in (None, "")}
+    p.set_defaults(**{**values, **config})
 
 
 def one_line(text: str) -> str:

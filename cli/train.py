@@ -16,10 +16,24 @@ are ordinary `rlps worker` processes, exactly as in a cluster. The run folder
     tb/                TensorBoard event files (--tensorboard; '' or --no-tensorboard: none)
     worker-<i>.log     each worker's output
 
-Stop rule: the mean of `reward_mean` over the last `--target-window` rollouts
-(rounds that carry new environment steps; with a3c/impala, pushes that finished an episode) reaches `--target-reward` (default: the environment's reward_threshold, 475
-for CartPole-v1), or a budget (`--max-rounds`, `--max-env-steps`,
-`--max-seconds`) runs out.
+    evals.jsonl        --eval-every: one line per evaluation (env_steps, round, version, wall: the
+                       time it started, eval_seconds, mean, std, returns), and one line
+                       {"kind": "train10", ...} when the mean of the last 10 finished training
+                       episodes first reaches the target
+
+Stop rule (`--stop-rule`): train, the mean of `reward_mean` over the last `--target-window`
+rollouts (rounds that carry new environment steps; with a3c/impala, pushes that finished an
+episode) reaches `--target-reward` (default: the environment's reward_threshold, 475 for
+CartPole-v1); eval, an evaluation's mean reaches it; both, an evaluation has reached it and
+so has the mean of the last 10 training episodes. A budget (`--max-rounds`,
+`--max-env-steps`, `--max-seconds`) stops the run too. An evaluation pauses the run (it
+runs on the server's loop before the round's weights are released), and its time is
+reported apart (done.json's eval_seconds), as an evaluation callback pauses a
+single-process learner.
+
+The last 10 training episodes: each push of a rollout's first round says how many episodes
+the rollout finished ("episodes") and their mean return (the push's reward); the mean is
+taken over the latest rollouts that add up to at least 10 episodes.
 """
 
 from __future__ import annotations
@@ -58,15 +72,17 @@ def groups() -> tuple[flags.Group, ...]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rlps.worker.presets import table
+
     for g in groups():
         g.add(p, overrides=flags.TRAIN_DEFAULTS)
+    p.formatter_class = flags.HelpFormatter
+    p.epilog = "presets (--preset tuned: the family of --env):\n\n" + table()
 
 
 def prepare(p: argparse.ArgumentParser, argv: list[str]) -> None:
-    """--config FILE: its values become the defaults under the command line."""
-    pre, _ = p.parse_known_args(argv)
-    if pre.config:
-        p.set_defaults(**flags.config_defaults(pre.config, flags.by_dest(groups())))
+    """--preset and --config FILE: their values become the defaults under the command line."""
+    flags.preset_defaults(p, argv, flags.by_dest(groups()))
 
 
 def resolve_mode(args: argparse.Namespace) -> None:
@@ -85,6 +101,8 @@ def resolve_mode(args: argparse.Namespace) -> None:
 def check(args: argparse.Namespace) -> None:
     """Everything that can be wrong with the flags, before the server or a worker starts."""
     resolve_mode(args)
+    if args.stop_rule != "train" and not args.eval_every:
+        raise flags.UsageError(f"--stop-rule {args.stop_rule} checks evaluations: give --eval-every N")
     settings_from(args)
     worker_cli = _worker_cli()
     worker_cli.ppo_config_from_args(args)
@@ -138,6 +156,13 @@ class Run:
         self.procs: list[subprocess.Popen] = []
         self.progress = None
         self.task = None
+        self.core = None
+        self.evaluator = None
+        self.next_eval = args.eval_every
+        self.eval_seconds = 0.0
+        self.eval_mean: float | None = None
+        self.hit = {"eval": False, "train10": False}
+        self.episodes: collections.deque[tuple[float, float]] = collections.deque()  # (mean return, count)
 
     # ------------------------------------------------------------ round events
     def on_round(self, r: RoundRecord) -> None:
@@ -151,8 +176,11 @@ class Run:
             self.recent.append(r.reward_mean)
         running = sum(self.recent) / len(self.recent)
         a = self.args
-        if self.target is not None and len(self.recent) == self.recent.maxlen and running >= self.target:
-            self._finish(f"target reward {self.target:g} reached (mean {running:.1f} over {len(self.recent)} rollouts)")
+        self._count_episodes(r)
+        if self.evaluator is not None and r.env_steps >= self.next_eval:
+            self._evaluate(r)
+        if self.target is not None and self._reached(running):
+            self._finish(self._target_reason(running))
         elif a.max_rounds and r.version >= a.max_rounds:
             self._finish(f"round budget {a.max_rounds} used")
         elif a.max_env_steps and r.env_steps >= a.max_env_steps:
@@ -161,7 +189,60 @@ class Run:
             elapsed = time.monotonic() - self.t0
             self.progress.update(self.task, completed=self._fraction(r, elapsed), round=r.round, version=r.version,
                                  reward=r.reward_mean, running=running, sps=r.env_steps / max(elapsed, 1e-9),
-                                 steps=r.env_steps)
+                                 steps=r.env_steps, eval=self._eval_text())
+
+    def _count_episodes(self, r: RoundRecord) -> None:
+        """The last-10-episodes mean: record each fresh push's episode count and mean return."""
+        for w in r.workers:
+            n = float(w.get("metrics", {}).get("episodes", 0.0))
+            if n > 0 and (w["env_steps"] > 0 or self.args.algo != "ppo"):
+                self.episodes.append((float(w["reward"]), n))
+        while len(self.episodes) > 1 and sum(n for _, n in list(self.episodes)[1:]) >= 10:
+            self.episodes.popleft()
+        total = sum(n for _, n in self.episodes)
+        if (self.target is not None and not self.hit["train10"] and total >= 10
+                and sum(m * n for m, n in self.episodes) / total >= self.target):
+            self.hit["train10"] = True
+            self._log_eval({"kind": "train10", "env_steps": r.env_steps, "round": r.round, "version": r.version,
+                            "wall": time.time(), "mean": sum(m * n for m, n in self.episodes) / total})
+
+    def _evaluate(self, r: RoundRecord) -> None:
+        """Play the evaluation episodes with this round's weights; the run waits meanwhile."""
+        t0 = time.time()
+        returns = self.evaluator({k: v.detach().numpy() for k, v in self.core.model.tensors.items()})
+        seconds = time.time() - t0
+        self.eval_seconds += seconds
+        every = self.args.eval_every
+        self.next_eval = (r.env_steps // every + 1) * every
+        self.eval_mean = sum(returns) / len(returns)
+        std = (sum((x - self.eval_mean) ** 2 for x in returns) / len(returns)) ** 0.5
+        if self.target is not None and self.eval_mean >= self.target:
+            self.hit["eval"] = True
+        self._log_eval({"env_steps": r.env_steps, "round": r.round, "version": r.version, "wall": t0,
+                        "eval_seconds": seconds, "mean": self.eval_mean, "std": std, "returns": returns})
+
+    def _log_eval(self, line: dict) -> None:
+        with open(self.dir / "evals.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+
+    def _reached(self, running: float) -> bool:
+        rule = self.args.stop_rule
+        if rule == "eval":
+            return self.hit["eval"]
+        if rule == "both":
+            return self.hit["eval"] and self.hit["train10"]
+        return len(self.recent) == self.recent.maxlen and running >= self.target
+
+    def _target_reason(self, running: float) -> str:
+        rule = self.args.stop_rule
+        if rule == "eval":
+            return f"target reward {self.target:g} reached by an evaluation (mean {self.eval_mean:.1f})"
+        if rule == "both":
+            return f"target reward {self.target:g} reached by an evaluation and by the last 10 training episodes"
+        return f"target reward {self.target:g} reached (mean {running:.1f} over {len(self.recent)} rollouts)"
+
+    def _eval_text(self) -> str:
+        return "" if self.eval_mean is None else f"eval {self.eval_mean:7.1f}"
 
     def _fraction(self, r: RoundRecord, elapsed: float) -> float:
         """Share of the tightest budget used, for the bar and its time-left estimate."""
@@ -194,10 +275,17 @@ class Run:
                            checkpoint_dir=str(self.dir / "checkpoints"), checkpoint_interval=a.checkpoint_interval,
                            round_log=str(self.dir / "rounds.jsonl"), tensorboard=self.tensorboard,
                            local_session=a.local_session)
+        (self.dir / "evals.jsonl").unlink(missing_ok=True)
+        if a.eval_every:
+            from rlps.worker.evaluate import Evaluator
+
+            self.evaluator = Evaluator(a.env, _worker_cli().parse_env_kwargs(a.env_kwargs), a.net, a.seed + 10_000,
+                                       a.eval_episodes)
         try:
             server = ServerHandle(cfg).start()
         except OSError as e:  # the port is taken, the run folder is not writable, ...
             raise CommandError(f"the server did not start: {e}") from e
+        self.core = server.core
         server.call(lambda: server.core.listeners.append(self.on_round))
         # SIGTERM (a scheduler, `rlps experiment`) stops the run like Ctrl-C: workers leave, results are written.
         main = threading.current_thread() is threading.main_thread()
@@ -235,10 +323,11 @@ class Run:
                 TextColumn("round {task.fields[round]:>5} v{task.fields[version]:<5}"),
                 TextColumn("reward {task.fields[reward]:8.1f} (running {task.fields[running]:7.1f}"
                            f"{' / ' + format(self.target, 'g') if self.target is not None else ''})"),
-                TextColumn("{task.fields[steps]:>9,} steps {task.fields[sps]:7,.0f}/s"),
+                TextColumn("{task.fields[steps]:>9,} steps {task.fields[sps]:7,.0f}/s {task.fields[eval]}"),
                 TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), refresh_per_second=4)
-            self.task = self.progress.add_task(f"{a.env} {a.aggregator} x{a.workers}", total=1000, round=0,
-                                               version=0, reward=0.0, running=0.0, sps=0.0, steps=0)
+            self.task = self.progress.add_task(f"{a.env} {a.aggregator} x{a.workers} [{self.preset_text()}]",
+                                               total=1000, round=0, version=0, reward=0.0, running=0.0, sps=0.0,
+                                               steps=0, eval="")
             progress_cm = self.progress
             progress_cm.__enter__()
         try:
@@ -253,6 +342,13 @@ class Run:
         finally:
             if progress_cm is not None:
                 progress_cm.__exit__(None, None, None)
+
+    def preset_text(self) -> str:
+        """The preset the run's defaults came from, as the progress view names it."""
+        from rlps.worker.presets import resolve
+
+        a = self.args
+        return f"preset {a.preset}" if a.preset != "tuned" else f"preset tuned ({resolve(a.preset, a.env).family})"
 
     def _stop_workers(self) -> None:
         stop_processes(self.procs, grace=15)
@@ -280,6 +376,7 @@ class Run:
                 "final_reward_mean": r.reward_mean if r else None,
                 "running_reward": running,
                 "rounds_applied": self.last.version if self.last else 0,
+                "eval_seconds": self.eval_seconds, "preset": self.args.preset,
                 "target_reward": self.target, "worker_exit_codes": [p.returncode for p in self.procs]}
         tmp = self.dir / "done.json.tmp"  # written last, and atomically: it is the run's verdict
         tmp.write_text(json.dumps(done, indent=2))

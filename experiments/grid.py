@@ -36,6 +36,9 @@ from .paper import check_rule, default_threshold, rule_flags, rule_order
 #: budget (R̄ is a mean over training, the steps table needs the curve beyond the
 #: threshold), so the target is switched off.
 NO_TARGET = ["--target-reward", "inf"]
+#: The paper's PPO settings, whatever `rlps train`'s own default preset is (a grid's or an
+#: environment's train_args may name another preset: the last --preset wins).
+PAPER_PRESET = ["--preset", "paper"]
 NETS = ("small", "medium", "large")
 
 
@@ -174,7 +177,7 @@ class RunSpec:
         if self.env.kwargs:
             argv += ["--env-kwargs", json.dumps(dict(self.env.kwargs), sort_keys=True)]
         argv += rule_flags(self.rule) + ["--seed", str(self.seed), "--workers", str(self.workers), "--net", self.net]
-        argv += self.env.budget_args() + NO_TARGET
+        argv += self.env.budget_args() + NO_TARGET + PAPER_PRESET
         argv += list(self.train_args) + list(self.env.train_args)
         return argv
 

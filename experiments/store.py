@@ -266,7 +266,17 @@ def conflicts(stored: dict[str, Any] | None, new_runs: Sequence[RunSpec]) -> lis
     if not stored:
         return []
     old = stored.get("runs", {})
-    return [r.key for r in new_runs if r.key in old and old[r.key].get("argv") != identity(r)]
+    return [r.key for r in new_runs if r.key in old and not same_flags(old[r.key].get("argv") or [], identity(r))]
+
+
+def same_flags(stored: list[str], new: list[str]) -> bool:
+    """Whether a stored run's flags are the new grid's. Runs stored before `rlps train` had
+    presets ran the paper's settings, which the grid now names with `--preset paper`."""
+    if "--preset" not in stored and "--preset" in new:
+        i = new.index("--preset")
+        if new[i + 1] == "paper":
+            new = new[:i] + new[i + 2:]
+    return stored == new
 
 
 def save_experiment(expdir: Path, stored: dict[str, Any] | None, g: Grid | None, runs: Sequence[RunSpec],

@@ -169,9 +169,12 @@ def test_train_shares_the_server_flags_with_its_own_defaults(monkeypatch):
     assert (train.port, train.metrics_port, train.checkpoint_interval) == (0, 0, 50)
     for dest, default in flags.TRAIN_DEFAULTS.items():
         assert getattr(train, dest) == default
-    # the barrier flags are the same definitions with the same defaults
+    # the barrier flags are the same definitions with the same defaults, under the paper's preset
+    # (the tuned one, train's default, sets the server's --lr)
+    paper = parse("train", "--preset", "paper")
     for f in flags.BARRIER.flags:
-        assert getattr(train, f.dest) == getattr(server, f.dest), f.flag
+        assert getattr(paper, f.dest) == getattr(server, f.dest), f.flag
+    assert train.lr != server.lr
     # the environment still wins over train's own default
     monkeypatch.setenv("RLPS_PORT", "6000")
     assert parse("train").port == 6000

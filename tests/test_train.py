@@ -21,12 +21,13 @@ def train(tmp_path: Path, *args: str, timeout: int = 300) -> tuple[Path, dict]:
 
 def test_run_folder_holds_everything(tmp_path):
     cfg = tmp_path / "run.toml"
-    cfg.write_text('workers = 2\naggregator = "r-weighted"\nmax-rounds = 25\nseed = 3\n')
+    cfg.write_text('workers = 2\naggregator = "r-weighted"\nmax-rounds = 25\nseed = 3\npreset = "paper"\n')
     run_dir, done = train(tmp_path, "--config", str(cfg), "--epochs", "5")
     settings = json.loads((run_dir / "settings.json").read_text())
     # The config file set these; the command line set epochs.
     assert settings["workers"] == 2 and settings["aggregator"] == "r-weighted" and settings["seed"] == 3
     assert settings["epochs"] == 5 and settings["env"] == "CartPole-v1"
+    assert settings["preset"] == "paper" and settings["envs"] == 1 and settings["lr"] == 5e-3  # the config's preset
     assert settings["tensorboard"] == str(run_dir / "tb")  # on by default, inside the run folder
     assert settings["port"] == 0 and settings["checkpoint_interval"] == 50  # train's own defaults
     rows = [json.loads(line) for line in (run_dir / "rounds.jsonl").read_text().splitlines()]
@@ -47,15 +48,36 @@ def test_run_folder_holds_everything(tmp_path):
     assert (run_dir / "worker-0.log").read_text().count("rlps worker") == 1
 
 
-def test_cartpole_learns_through_the_server(tmp_path):
+def test_cartpole_learns_through_the_server_with_the_paper_preset(tmp_path):
     """2 workers, seed 0: average return >= 195 within 400 rounds.
 
     Measured: seeds 0, 1, 2 need 81, 81 and 101 rounds (36k-44k env steps, 6-9 s); 400 leaves a 4x margin.
     """
-    run_dir, done = train(tmp_path, "--workers", "2", "--seed", "0", "--target-reward", "195",
+    run_dir, done = train(tmp_path, "--preset", "paper", "--workers", "2", "--seed", "0", "--target-reward", "195",
                           "--max-rounds", "400")
     assert done["solved"], done
     assert done["running_reward"] >= 195 and done["rounds"] <= 400
+
+
+def test_the_tuned_preset_solves_cartpole_by_evaluation_and_training(tmp_path):
+    """The default (tuned) preset, 2 workers of 16 envs: an evaluation of 10 deterministic episodes
+    and the last 10 training episodes both reach 475 within 200k env steps (the issue's bar)."""
+    run_dir, done = train(tmp_path, "--workers", "2", "--seed", "0", "--eval-every", "5000", "--stop-rule", "both",
+                          "--max-rounds", "0", "--max-env-steps", "200000")
+    assert done["solved"] and done["preset"] == "tuned", done
+    lines = [json.loads(x) for x in (run_dir / "evals.jsonl").read_text().splitlines()]
+    evals = [x for x in lines if "kind" not in x]
+    assert [x["kind"] for x in lines if "kind" in x] == ["train10"]
+    assert evals[-1]["mean"] >= 475 or any(e["mean"] >= 475 for e in evals)
+    assert all(len(e["returns"]) == 10 and e["eval_seconds"] > 0 for e in evals)
+    steps = [e["env_steps"] for e in evals]
+    assert steps == sorted(steps) and all(b // 5000 > a // 5000 for a, b in zip(steps, steps[1:]))
+    assert done["env_steps"] <= 200_000 + 2 * 16 * 32 and done["eval_seconds"] > 0
+    rows = [json.loads(line) for line in (run_dir / "rounds.jsonl").read_text().splitlines()]
+    # 16 envs x 32 steps per worker; steps that only autoreset an env are no transitions, so a
+    # rollout takes up to 15 more (one step of the 16) to count 512 of them
+    assert 2 * 16 * 32 <= rows[0]["round_env_steps"] < 2 * (16 * 32 + 16)
+    assert all(w["metrics"]["episodes"] >= 0 for w in rows[0]["workers"])
 
 
 def test_the_verdict_is_the_moment_the_run_stopped(tmp_path):

@@ -51,6 +51,16 @@ def add_arguments(parser: argparse.ArgumentParser, exclude: Container[str] = ())
     worker_training().add(parser, exclude=exclude)
 
 
+def prepare(parser: argparse.ArgumentParser, argv: list[str]) -> None:
+    """--preset: its values for --env's family become the defaults under the command line."""
+    from rlps.cli.flags import HelpFormatter, by_dest, preset_defaults
+    from rlps.worker.presets import table
+
+    parser.formatter_class = HelpFormatter
+    parser.epilog = "presets (--preset tuned: the family of --env; set the server's --lr to the preset's):\n\n" + table()
+    preset_defaults(parser, argv, by_dest((WORKER_CONNECTION, worker_training())))
+
+
 def ppo_config_from_args(args: argparse.Namespace) -> PPOConfig:
     defaults = PPOConfig()
     values = {}

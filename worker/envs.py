@@ -2,9 +2,12 @@
 
 ``make_env`` builds any gymnasium id (the paper's five: CartPole-v1,
 LunarLander-v3 with ``continuous=True``, BipedalWalker-v3, HalfCheetah-v5,
-HumanoidStandup-v5). Every worker runs ONE environment (no vector env): the
-rollout loop in ``ppo.py`` resets it itself, so no autoreset step has to be
-masked out of GAE.
+HumanoidStandup-v5). A worker runs one environment (``--envs 1``, the paper's
+setting: the rollout loop in ``ppo.py`` resets it itself) or ``make_envs``' N of
+them as a gymnasium VectorEnv, stepped together with one batched policy forward
+(``--vector sync`` in this process, ``async`` in one subprocess each, for
+environments whose step costs more than the hand-off). The vector collector
+leaves gymnasium's next-step autoreset step out of the rollout (ppo.py).
 
 Observation normalisation rule (shared statistics)
 --------------------------------------------------
@@ -62,6 +65,18 @@ def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None, seed: int | 
     seed_env(env, seed)
     return env
 
+
+
+#: ``--vector``: how a worker's N environments are stepped.
+VECTOR_MODES = ("sync", "async")
+
+
+def make_envs(env_id: str, env_kwargs: dict[str, Any] | None, n: int, mode: str = "sync") -> gym.vector.VectorEnv:
+    """N environments as one gymnasium VectorEnv (default next-step autoreset); seeded at the
+    first reset by ``VectorState.start`` (env i with seed + i)."""
+    if mode not in VECTOR_MODES:
+        raise ValueError(f"--vector must be one of {', '.join(VECTOR_MODES)}, got {mode!r}")
+    return gym.make_vec(env_id, num_envs=int(n), vectorization_mode=mode, **(env_kwargs or {}))
 
 def seed_env(env: gym.Env, seed: int | None) -> None:
     """Seed the spaces now and the env at its first reset (``first_reset``)."""
@@ -133,6 +148,13 @@ class ObsNorm:
         self.d_sum += o
         self.d_sumsq += o * o
 
+    def observe_batch(self, obs: np.ndarray) -> None:
+        """Record raw observations [B, obs_dim] in the pending increments (a vector env's live rows)."""
+        o = np.asarray(obs, np.float64).reshape(-1, self.obs_dim)
+        self.d_count[0] += o.shape[0]
+        self.d_sum += o.sum(axis=0)
+        self.d_sumsq += (o * o).sum(axis=0)
+
     def increments(self) -> dict[str, np.ndarray]:
         """The pending increments, to push (zeros when nothing new was collected)."""
         return {OBS_NORM_COUNT: self.d_count.copy(), OBS_NORM_SUM: self.d_sum.copy(), OBS_NORM_SUMSQ: self.d_sumsq.copy()}
@@ -153,6 +175,10 @@ class ObsNorm:
         self.accepted()
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """Normalise with the global statistics; float32 for the network."""
-        o = (np.asarray(obs, np.float64).reshape(self.obs_dim) - self.mean) * self.inv_std
+        """Normalise one observation with the global statistics; float32 for the network."""
+        return self.batch(obs)[0]
+
+    def batch(self, obs: np.ndarray) -> np.ndarray:
+        """Normalise a batch [B, obs_dim] with the global statistics; float32 for the network."""
+        o = (np.asarray(obs, np.float64).reshape(-1, self.obs_dim) - self.mean) * self.inv_std
         return np.clip(o, -CLIP, CLIP).astype(np.float32)

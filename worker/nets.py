@@ -141,6 +141,35 @@ class NumpyActor:
         return action, logp
 
 
+    def forward(self, obs: np.ndarray) -> np.ndarray:
+        """The actor's output (logits or Gaussian means) for a batch [N, obs_dim] of observations."""
+        h = obs
+        for w, b in self.layers[:-1]:
+            h = np.tanh(h @ w.T + b)
+        w, b = self.layers[-1]
+        return h @ w.T + b
+
+    def batch(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(raw actions [N] or [N, act_dim], their log-probs [N] float64) for N observations at once:
+        one forward for all of a worker's environments."""
+        out = self.forward(obs)
+        if self.discrete:
+            z = out - out.max(axis=1, keepdims=True)
+            cdf = np.cumsum(np.exp(z), axis=1)
+            u = rng.random(out.shape[0]) * cdf[:, -1]
+            a = np.minimum((cdf <= u[:, None]).sum(axis=1), out.shape[1] - 1)
+            return a, z[np.arange(len(a)), a].astype(np.float64) - np.log(cdf[:, -1].astype(np.float64))
+        noise = rng.standard_normal(out.shape).astype(np.float32)
+        action = out + np.exp(self.logstd) * noise
+        logp = np.sum(-0.5 * noise.astype(np.float64) ** 2 - self.logstd - 0.5 * math.log(2 * math.pi), axis=1)
+        return action, logp
+
+    def mode(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic actions of an evaluation: the most likely (Discrete) or the mean (Box)."""
+        out = self.forward(obs)
+        return out.argmax(axis=1) if self.discrete else out
+
+
 def space_dims(observation_space: gym.Space) -> int:
     if not isinstance(observation_space, gym.spaces.Box):
         raise ValueError(f"unsupported observation space {observation_space!r} (Box only)")

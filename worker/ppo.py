@@ -82,6 +82,8 @@ class PPOConfig:
     reward_scale: float = 1.0    # rewards are multiplied by this for GAE and the value loss only
     lr: float = 5e-3             # local Adam (FedAvg, local.py); pair with the server's --lr 5e-3 (CartPole)
     adam_eps: float = 1e-5
+    envs: int = 1                # N environments per worker (1: the paper's single env; >1: a VectorEnv)
+    vector: str = "sync"         # N > 1: sync (this process) or async (a subprocess per env)
 
 
 # --------------------------------------------------------------------------- rollout
@@ -100,6 +102,14 @@ class EnvState:
     @classmethod
     def start(cls, env: gym.Env) -> "EnvState":
         return cls(env=env, obs=first_reset(env))
+
+
+def start_state(env: "gym.Env | gym.vector.VectorEnv") -> "EnvState | VectorState":
+    """The state a worker's first rollout starts from, for one env or a VectorEnv (seeded as
+    ``envs.seed_env`` said)."""
+    if isinstance(env, gym.vector.VectorEnv):
+        return VectorState.start(env, getattr(env, "_rlps_seed", None))
+    return EnvState.start(env)
 
 
 @dataclass
@@ -160,12 +170,14 @@ def compute_gae(
 
 def collect_rollout(
     policy: ActorCritic,
-    state: EnvState,
+    state: "EnvState | VectorState",
     cfg: PPOConfig,
     rng: np.random.Generator,
     obs_norm: ObsNorm | None = None,
 ) -> Rollout:
-    """Run the rollout rule with the current weights and compute GAE."""
+    """Run the rollout rule with the current weights and compute GAE (one env, or a vector of them)."""
+    if isinstance(state, VectorState):
+        return collect_vector_rollout(policy, state, cfg, rng, obs_norm)
     t0 = time.perf_counter()
     actor = policy.sampler()
     env = state.env
@@ -211,35 +223,150 @@ def collect_rollout(
         end_l[-1] = True
         boot_obs[t - 1] = prep(state.obs)
 
-    obs = torch.from_numpy(np.stack(obs_l))
     steps = np.asarray(sorted(boot_obs), dtype=np.int64)
     boot = torch.from_numpy(np.stack([boot_obs[s] for s in steps])) if boot_obs else None
+    actions = torch.as_tensor(np.asarray(act_l)) if box else torch.as_tensor(np.asarray(act_l), dtype=torch.int64)
+    return finish_rollout(policy, cfg, torch.from_numpy(np.stack(obs_l)), actions,
+                          torch.tensor(logp_l, dtype=torch.float32), np.asarray(rew_l, dtype=np.float64),
+                          np.asarray(term_l), np.asarray(end_l), steps, boot, episodes, lengths, t, t0)
+
+
+def finish_rollout(policy: ActorCritic, cfg: PPOConfig, obs: torch.Tensor, actions: torch.Tensor,
+                   logprobs: torch.Tensor, raw_rewards: np.ndarray, terminated: np.ndarray, ends: np.ndarray,
+                   boot_steps: np.ndarray, boot: torch.Tensor | None, episodes: list[float], lengths: list[int],
+                   env_steps: int, t0: float) -> Rollout:
+    """Values, GAE and the Rollout of collected transitions, one segment after the other
+    (``ends`` closes each), whichever collector gathered them."""
     with torch.no_grad():
         v = policy.value(obs)
         values = v.double().numpy()
-        next_values = next_state_values(policy, v, steps, boot).double().numpy()
-    terminated = np.asarray(term_l)
-    ends = np.asarray(end_l)
-    rewards = np.asarray(rew_l, dtype=np.float64) * cfg.reward_scale
+        next_values = next_state_values(policy, v, boot_steps, boot).double().numpy()
+    rewards = raw_rewards * cfg.reward_scale
     adv, ret = compute_gae(rewards, values, next_values, terminated, ends, cfg.gamma, cfg.gae_lambda)
-    actions = torch.as_tensor(np.asarray(act_l)) if box else torch.as_tensor(np.asarray(act_l), dtype=torch.int64)
     return Rollout(
         obs=obs,
         actions=actions,
-        logprobs=torch.tensor(logp_l, dtype=torch.float32),
+        logprobs=logprobs,
         values=torch.from_numpy(values).float(),
         advantages=torch.from_numpy(adv).float(),
         returns=torch.from_numpy(ret).float(),
         terminated=terminated,
         ends=ends,
         rewards=rewards,
-        boot_steps=steps,
+        boot_steps=boot_steps,
         boot_obs=boot,
         episode_returns=episodes,
         episode_lengths=lengths,
-        env_steps=t,
+        env_steps=env_steps,
         seconds=time.perf_counter() - t0,
     )
+
+
+@dataclass
+class VectorState:
+    """What survives between two rollouts of a worker with N environments (a gymnasium
+    VectorEnv in its default next-step autoreset mode): the observations, which envs
+    reset on their next ``step()`` (that step is no transition), and each unfinished
+    episode's running return and length."""
+
+    envs: gym.vector.VectorEnv
+    obs: np.ndarray
+    resetting: np.ndarray     # [N] bool: the next step() of env i only resets it
+    episode_return: np.ndarray  # [N] float64
+    episode_length: np.ndarray  # [N] int64
+
+    @classmethod
+    def start(cls, envs: gym.vector.VectorEnv, seed: int | None) -> "VectorState":
+        n = envs.num_envs
+        obs, _ = envs.reset(seed=seed)  # env i gets seed + i
+        return cls(envs, obs, np.zeros(n, bool), np.zeros(n), np.zeros(n, np.int64))
+
+
+def collect_vector_rollout(
+    policy: ActorCritic,
+    state: VectorState,
+    cfg: PPOConfig,
+    rng: np.random.Generator,
+    obs_norm: ObsNorm | None = None,
+) -> Rollout:
+    """The rollout rule over N environments stepped together, one batched policy forward a step.
+
+    The rule counts over all N: stop at the first step where at least ``min_episodes``
+    episodes have finished AND at least ``min_steps`` transitions were taken in all.
+
+    Gymnasium's autoreset comes on the NEXT ``step()``: an env whose episode ended at
+    step t returns its first observation of a new episode at step t + 1, with reward 0
+    and the action ignored. That step is no transition: it is left out of the rollout
+    (not stored, not counted, not observed by the normaliser), so GAE never crosses an
+    episode boundary. The observation returned at step t is the final one: a truncation
+    bootstraps from V of it, a termination from nothing (module docstring).
+
+    The rollout holds env 0's transitions, then env 1's, ...; every env's last
+    transition ends its segment (the cut bootstraps from V of its current observation).
+    """
+    t0 = time.perf_counter()
+    actor = policy.sampler()
+    envs = state.envs
+    n = envs.num_envs
+    space = envs.single_action_space
+    box = isinstance(space, gym.spaces.Box)
+
+    def prep(o: np.ndarray) -> np.ndarray:
+        o = np.asarray(o).reshape(o.shape[0], -1)
+        return obs_norm.batch(o) if obs_norm is not None else o.astype(np.float32, copy=False)
+
+    xs, acts, logps, rews, terms, ends, lives = [], [], [], [], [], [], []
+    finals: dict[tuple[int, int], np.ndarray] = {}  # (step, env) -> normalised final obs of a truncation
+    episodes: list[float] = []
+    lengths: list[int] = []
+    taken = 0
+    t = 0
+    while True:
+        live = ~state.resetting
+        x = prep(state.obs)
+        if obs_norm is not None:
+            obs_norm.observe_batch(np.asarray(state.obs).reshape(n, -1)[live])
+        a, logp = actor.batch(x, rng)
+        next_obs, reward, terminated, truncated, _ = envs.step(np.clip(a, space.low, space.high) if box else a)
+        terminated = np.asarray(terminated, bool) & live
+        done = (terminated | np.asarray(truncated, bool)) & live
+        reward = np.where(live, np.asarray(reward, np.float64), 0.0)
+        state.episode_return += reward
+        state.episode_length += live
+        for i in np.flatnonzero(done):
+            episodes.append(float(state.episode_return[i]))
+            lengths.append(int(state.episode_length[i]))
+            if not terminated[i]:
+                finals[(t, int(i))] = prep(next_obs[i:i + 1])[0]
+        state.episode_return[done] = 0.0
+        state.episode_length[done] = 0
+        xs.append(x), acts.append(a), logps.append(logp), rews.append(reward)
+        terms.append(terminated), ends.append(done), lives.append(live)
+        state.resetting = done
+        state.obs = next_obs
+        taken += int(live.sum())
+        t += 1
+        if len(episodes) >= cfg.min_episodes and taken >= cfg.min_steps:
+            break
+
+    # [T, N] -> env-major [N, T], keeping the transitions (not the reset steps).
+    keep = np.stack(lives).T
+    pos = np.cumsum(keep.ravel()).reshape(keep.shape) - 1  # flat index of (env, step)
+    major = lambda rows: np.swapaxes(np.stack(rows), 0, 1)[keep]  # noqa: E731
+    end = major(ends)
+    for i in range(n):  # the cut: each env's last transition ends its segment
+        if keep[i].any():
+            last = int(np.flatnonzero(keep[i])[-1])
+            if not end[pos[i, last]]:
+                end[pos[i, last]] = True
+                finals[(last, i)] = prep(np.asarray(state.obs)[i:i + 1])[0]
+    boot_at = {int(pos[i, s]): o for (s, i), o in finals.items()}
+    steps = np.asarray(sorted(boot_at), dtype=np.int64)
+    boot = torch.from_numpy(np.stack([boot_at[s] for s in steps])) if boot_at else None
+    actions = torch.as_tensor(major(acts)) if box else torch.as_tensor(major(acts), dtype=torch.int64)
+    return finish_rollout(policy, cfg, torch.from_numpy(np.ascontiguousarray(major(xs))), actions,
+                          torch.from_numpy(major(logps).astype(np.float32)), major(rews), major(terms), end,
+                          steps, boot, episodes, lengths, taken, t0)
 
 
 def next_state_values(policy: ActorCritic, values: torch.Tensor, boot_steps: np.ndarray,

@@ -62,17 +62,17 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_env, seed_env
+from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_env, make_envs, seed_env
 from rlps.worker.nets import ActorCritic, build_policy, parameter_count
 from rlps.worker.ppo import (
     DIAGNOSTICS,
-    EnvState,
     Minibatch,
     PPOConfig,
     Rollout,
     collect_rollout,
     optimizer_step,
     ppo_update,
+    start_state,
 )
 
 #: Worker algorithms that push once per segment and need a server in async mode.
@@ -246,9 +246,13 @@ class Worker:
             # One parseable line, whatever cfg.quiet: the port may have been picked just now.
             print(f"rlps worker metrics on :{self.metrics_port}", flush=True)
 
-        env = make_env(cfg.env_id, cfg.env_kwargs, None)
-        norm = ObsNorm(int(np.prod(env.observation_space.shape))) if cfg.use_obs_norm() else None
-        shape_policy = build_policy(cfg.net, env.observation_space, env.action_space, 0)
+        n = cfg.ppo.envs
+        env = make_env(cfg.env_id, cfg.env_kwargs, None) if n == 1 else make_envs(cfg.env_id, cfg.env_kwargs, n,
+                                                                                      cfg.ppo.vector)
+        obs_space = getattr(env, "single_observation_space", env.observation_space)
+        act_space = getattr(env, "single_action_space", env.action_space)
+        norm = ObsNorm(int(np.prod(obs_space.shape))) if cfg.use_obs_norm() else None
+        shape_policy = build_policy(cfg.net, obs_space, act_space, 0)
         client = ParameterServerClient(
             cfg.server,
             name=cfg.name,
@@ -271,9 +275,9 @@ class Worker:
             )
             run_seed = cfg.seed if cfg.seed is not None else int(info.settings.seed)
             env_seed, sample_seed = worker_seeds(run_seed, info.worker_index)
-            policy = build_policy(cfg.net, env.observation_space, env.action_space, run_seed)
+            policy = build_policy(cfg.net, obs_space, act_space, run_seed)
             print(
-                f"rlps worker {cfg.name or info.worker_id} (index {info.worker_index}): {cfg.env_id}, "
+                f"rlps worker {cfg.name or info.worker_id} (index {info.worker_index}): {cfg.env_id} x{n}, "
                 f"net {cfg.net} with {parameter_count(policy)} parameters, run seed {run_seed}, "
                 f"algo {cfg.algo}, update {info.settings.update_kind}, obs-norm {'on' if norm else 'off'}",
                 flush=True,
@@ -323,7 +327,7 @@ class Worker:
         """Pull, then forever: collect a rollout by `rule`, and `learn` from it (one or more
         pushes; it returns the weights to go on with, None to stop)."""
         w = self.load(policy, norm, self.pull(client, 0), client)
-        state = EnvState.start(env)
+        state = start_state(env)
         while True:
             ro = collect_rollout(policy, state, rule, gen, norm)
             reward = self.collected(ro)
@@ -375,10 +379,13 @@ class Worker:
         """``ppo_update`` whose step is a push-and-pull: one gradient push (one server
         round) per minibatch update, carrying that update's diagnostics."""
 
+        first = {"episodes": float(len(ro.episode_returns))}  # the rollout's first push says how many
+
         def push_and_pull(mb: Minibatch) -> bool:
-            nonlocal w
+            nonlocal w, first
             w = self.exchange(client, policy, norm, w, mb.grads, reward, mb.loss, mb.samples, "gradient",
-                              mb.diagnostics())
+                              {**mb.diagnostics(), **first})
+            first = {}
             return w is not None
 
         ppo_update(policy, ro, self.cfg.ppo, gen, push_and_pull)
@@ -392,7 +399,7 @@ class Worker:
         done = ppo_update(policy, ro, ppo, gen, optimizer_step(opt))
         params = {n: p.detach().clone() for n, p in policy.named_parameters()}
         return self.exchange(client, policy, norm, w, params, reward, float(np.mean(done.losses)), len(ro),
-                             "parameters", done.mean_diagnostics())
+                             "parameters", {**done.mean_diagnostics(), "episodes": float(len(ro.episode_returns))})
 
     def exchange(self, client, policy, norm, w, update, reward, loss, samples, kind, metrics=None):
         """Push one update for w.version and load the next version, in one exchange.
