@@ -58,12 +58,16 @@ class Task:
     eval_every: int
     max_env_steps: int
     max_seconds: float
+    stop: str = "both"  # both: until the eval and the last-10 mean reached the threshold; eval: the eval
 
 
 TASKS: dict[str, Task] = {
     # SB3 also stops at the Zoo's n_timesteps (1e5 and 1e6), the horizon of its schedules.
     "cartpole": Task("CartPole-v1", {}, 5, 475.0, 5_000, 500_000, 300.0),
-    "lunarlander": Task("LunarLander-v3", {"continuous": True}, 3, 200.0, 25_000, 3_000_000, 1200.0),
+    # The last-10 training mean of LunarLander can take far longer than the evaluation (SB3's had
+    # not reached 200 after 25 minutes here): its runs stop at the solving evaluation, and
+    # report the last-10 mean only where it came first.
+    "lunarlander": Task("LunarLander-v3", {"continuous": True}, 3, 200.0, 25_000, 1_000_000, 1200.0, "eval"),
     "halfcheetah": Task("HalfCheetah-v5", {}, 1, None, 50_000, 10**9, 900.0),
 }
 ALL = ("cartpole", "lunarlander")
@@ -79,10 +83,10 @@ def command(system: str, task: Task, seed: int, max_seconds: float, run_dir: Pat
               "--max-env-steps", str(task.max_env_steps), "--max-seconds", str(max_seconds)]
     if system == "sb3":
         return [sys.executable, str(SB3_SCRIPT), *common, "--threshold", str(threshold),
-                "--torch-threads", str(sb3_threads), "--out", str(run_dir)]
+                "--torch-threads", str(sb3_threads), "--stop", task.stop, "--out", str(run_dir)]
     workers = system.removeprefix("rlps-").removesuffix("w")
     return [sys.executable, "-m", "rlps.cli", "train", *common, "--workers", workers,
-            "--target-reward", str(threshold), "--stop-rule", "both", "--max-rounds", "0",
+            "--target-reward", str(threshold), "--stop-rule", task.stop, "--max-rounds", "0",
             "--no-progress", "--run-dir", str(run_dir)]
 
 

@@ -15,8 +15,8 @@ and it scores raw rewards. The Monitor returns of the training episodes give the
 DIR/evals.jsonl gets one line per evaluation, {"env_steps", "wall" (time.time() at eval
 start), "eval_seconds", "mean", "std"}, and one {"kind": "train10", "env_steps", "wall"}
 line when the mean of the last 10 training episodes first reaches the threshold. `rlps train
---run-dir` writes the same format. The run stops when both have happened, or when it runs
-out of budget. DIR/done.json holds the totals.
+--run-dir` writes the same format. The run stops when both have happened (--stop eval: when
+an evaluation has), or when it runs out of budget. DIR/done.json holds the totals.
 
 Budgets: --max-seconds is wall time since start-up, evaluations included, the same budget
 `rlps train --max-seconds` applies. --max-env-steps counts env steps.
@@ -173,7 +173,7 @@ class SolveCallback(BaseCallback):
                         "mean": self.last_mean, "std": float(np.std(rets))})
             if self.solved_at is None and self.last_mean >= self.a.threshold:
                 self.solved_at = steps
-        if self.solved_at is not None and self.train10_at is not None:
+        if self.solved_at is not None and (self.train10_at is not None or self.a.stop == "eval"):
             self.reason = "solved"
         elif steps >= self.a.max_env_steps:
             self.reason = "max_env_steps"
@@ -196,6 +196,9 @@ def main() -> None:
     p.add_argument("--max-seconds", type=float, default=float("inf"),
                    help="wall seconds since start-up, evaluations included")
     p.add_argument("--torch-threads", type=int, default=0, help="0: torch's default")
+    p.add_argument("--stop", choices=("both", "eval"), default="both",
+                   help="both: stop once an evaluation and the last-10 mean have reached the threshold; "
+                        "eval: once an evaluation has")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)

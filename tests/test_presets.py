@@ -67,12 +67,12 @@ def test_tuned_presets_follow_the_env_family_and_every_flag_given_wins(monkeypat
     for k in [k for k in __import__("os").environ if k.startswith("RLPS_")]:
         monkeypatch.delenv(k)
     a = parse("train")
-    assert (a.preset, a.envs, a.min_steps, a.min_episodes, a.epochs, a.lr) == ("tuned", 16, 512, 0, 10, 2e-3)
+    assert (a.preset, a.envs, a.min_steps, a.min_episodes, a.epochs, a.lr) == ("tuned", 16, 512, 0, 5, 3e-3)
     ll = parse("train", "--env", "LunarLander-v3", "--epochs", "7")
-    assert (ll.envs, ll.minibatches, ll.epochs, ll.gamma, ll.ent_coef) == (16, 256, 7, 0.999, 0.01)
+    assert (ll.envs, ll.minibatches, ll.epochs, ll.gamma, ll.ent_coef) == (8, 128, 7, 0.999, 0.01)
     assert resolve("tuned", "HalfCheetah-v5").family == "mujoco"
     assert resolve("tuned", "Acrobot-v1").family == "default"
-    assert parse("train", "--preset", "lunarlander").min_steps == 16 * 1024  # a family by name, any env
+    assert parse("train", "--preset", "lunarlander").min_steps == 8 * 1024  # a family by name, any env
     monkeypatch.setenv("RLPS_LR", "0.01")  # the environment wins over the preset ...
     assert parse("train").lr == 0.01
     cfg = tmp_path / "run.toml"
@@ -81,7 +81,7 @@ def test_tuned_presets_follow_the_env_family_and_every_flag_given_wins(monkeypat
     assert (c.preset, c.lr, c.envs, c.min_steps) == ("paper", 0.02, 1, 2000)
     assert parse("train", "--config", str(cfg), "--preset", "cartpole").envs == 16  # the command line over all
     w = parse("worker", "--preset", "tuned", "--env", "LunarLander-v3")
-    assert (w.envs, w.minibatches) == (16, 256)
+    assert (w.envs, w.minibatches) == (8, 128)
 
 
 # --------------------------------------------------------------------------- vector rollouts

@@ -48,14 +48,16 @@ PAPER = Preset("paper", (), "the paper, Methods; tuned for CartPole with K=10 fu
 #: Tuned families; the first whose prefix matches the env id wins, the last is the fallback.
 TUNED: tuple[Preset, ...] = (
     Preset("cartpole", ("CartPole",),
-           f"{ZOO} CartPole-v1 (8 envs x 32 steps, gamma 0.98, lambda 0.8); 16 envs, 10 epochs and a constant "
-           "lr 2e-3 in place of 20 epochs at lr 1e-3 falling to 0: half the rounds to solve",
-           {"envs": 16, "min_steps": 16 * 32, "min_episodes": 0, "epochs": 10, "minibatches": 1, "lr": 2e-3,
+           f"{ZOO} CartPole-v1 (8 envs x 32 steps, gamma 0.98, lambda 0.8); 16 envs, 5 epochs and a constant "
+           "lr 3e-3 in place of 20 epochs at lr 1e-3 falling to 0: a third of the rounds to solve (local PPO, "
+           "seeds 1-5: median 425 updates against 1,260-2,400 for the Zoo's settings on seeds 1-3)",
+           {"envs": 16, "min_steps": 16 * 32, "min_episodes": 0, "epochs": 5, "minibatches": 1, "lr": 3e-3,
             "gamma": 0.98, "gae_lambda": 0.8, "ent_coef": 0.0, "clip_coef": 0.2, "obs_norm": "off"}),
     Preset("lunarlander", ("LunarLander",),
            f"{ZOO} LunarLanderContinuous-v3 (16 envs x 1024 steps, batch 64, 4 epochs, lr 3e-4, gamma 0.999, "
-           "lambda 0.98, entropy 0.01)",
-           {"envs": 16, "min_steps": 16 * 1024, "min_episodes": 0, "epochs": 4, "minibatches": 256, "lr": 3e-4,
+           "lambda 0.98, entropy 0.01); 8 envs a worker, so that 2 workers collect the Zoo's 16 x 1024 (one "
+           "worker with 8 solved seed 1 in 254k env steps, with 16 in 475k)",
+           {"envs": 8, "min_steps": 8 * 1024, "min_episodes": 0, "epochs": 4, "minibatches": 128, "lr": 3e-4,
             "gamma": 0.999, "gae_lambda": 0.98, "ent_coef": 0.01, "clip_coef": 0.2, "obs_norm": "off"}),
     Preset("bipedalwalker", ("BipedalWalker",),
            f"{ZOO} BipedalWalker-v3 (32 envs x 2048 steps, batch 64, 10 epochs, lr 3e-4, gamma 0.999, clip 0.18, "
