@@ -552,12 +552,13 @@ def config_defaults(path: str, flags: Mapping[str, Flag], what: str = "config") 
 
 def preset_defaults(p: argparse.ArgumentParser, argv: Sequence[str], flags: Mapping[str, Flag]) -> None:
     """--preset and --config as the parser's defaults, in this order of precedence: the command
-    line, then --config FILE, then RLPS_<FLAG>, then the preset's values for --env's family,
-    then the flags' own defaults."""
+    line, then --config FILE, then RLPS_<FLAG>, then the preset's values for --env's family
+    (split over --workers where the parser has that flag: `rlps train`), then the flags' own
+    defaults."""
     from rlps.worker.presets import resolve
 
     pre = argparse.ArgumentParser(add_help=False)
-    for f in ("--config", "--preset", "--env"):
+    for f in ("--config", "--preset", "--env", "--workers", "--envs"):
         if f.lstrip("-") in flags:
             pre.add_argument(f, default=None)
     given, _ = pre.parse_known_args(list(argv))
@@ -569,7 +570,9 @@ def preset_defaults(p: argparse.ArgumentParser, argv: Sequence[str], flags: Mapp
             preset = resolve(str(pick("preset")), str(pick("env") or ""))
         except ValueError as e:
             raise UsageError(f"--preset: {e}") from None
-        values = {dest: v for dest, v in preset.values.items()
+        workers = int(pick("workers") or 1) if "workers" in flags else 1
+        envs = getattr(given, "envs", None) or config.get("envs")  # given: per worker, steps follow it
+        values = {dest: v for dest, v in preset.split(workers, int(envs) if envs else None).items()
                   if dest in flags and os.environ.get(flags[dest].env_var) in (None, "")}
     p.set_defaults(**{**values, **config})
 

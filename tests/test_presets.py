@@ -66,22 +66,31 @@ def test_the_paper_preset_gives_the_pinned_weights(make_server, env_id):
 def test_tuned_presets_follow_the_env_family_and_every_flag_given_wins(monkeypatch, tmp_path):
     for k in [k for k in __import__("os").environ if k.startswith("RLPS_")]:
         monkeypatch.delenv(k)
-    a = parse("train")
+    a = parse("train", "--workers", "1")
     assert (a.preset, a.envs, a.min_steps, a.min_episodes, a.epochs, a.lr) == ("tuned", 16, 512, 0, 5, 3e-3)
-    ll = parse("train", "--env", "LunarLander-v3", "--epochs", "7")
-    assert (ll.envs, ll.minibatches, ll.epochs, ll.gamma, ll.ent_coef) == (8, 128, 7, 0.999, 0.01)
+    # the run's environments and rollout are split over the workers; a minibatch keeps its size
+    ll = parse("train", "--env", "LunarLander-v3", "--epochs", "7", "--workers", "1")
+    assert (ll.envs, ll.min_steps, ll.minibatches, ll.epochs, ll.gamma, ll.ent_coef) == (
+        16, 16384, 256, 7, 0.999, 0.01)
+    ll2 = parse("train", "--env", "LunarLander-v3", "--workers", "2")
+    assert (ll2.envs, ll2.min_steps, ll2.minibatches) == (8, 8192, 128)
+    cp2 = parse("train", "--workers", "2")
+    assert (cp2.envs, cp2.min_steps, cp2.minibatches) == (8, 256, 1)  # a full batch stays one minibatch
+    cp = parse("train", "--workers", "2", "--envs", "16")  # --envs given: per worker, the steps follow it
+    assert (cp.envs, cp.min_steps) == (16, 512)
+    assert parse("train", "--preset", "paper", "--workers", "2").min_steps == 2000  # the paper's is per worker
     assert resolve("tuned", "HalfCheetah-v5").family == "mujoco"
     assert resolve("tuned", "Acrobot-v1").family == "default"
-    assert parse("train", "--preset", "lunarlander").min_steps == 8 * 1024  # a family by name, any env
+    assert parse("train", "--preset", "lunarlander", "--workers", "1").min_steps == 16 * 1024  # by name, any env
     monkeypatch.setenv("RLPS_LR", "0.01")  # the environment wins over the preset ...
-    assert parse("train").lr == 0.01
+    assert parse("train").lr == 0.01 and parse("train").workers == 4
     cfg = tmp_path / "run.toml"
     cfg.write_text('lr = 0.02\npreset = "paper"\n')
     c = parse("train", "--config", str(cfg))  # ... and a config file over both
     assert (c.preset, c.lr, c.envs, c.min_steps) == ("paper", 0.02, 1, 2000)
-    assert parse("train", "--config", str(cfg), "--preset", "cartpole").envs == 16  # the command line over all
+    assert parse("train", "--config", str(cfg), "--preset", "cartpole").envs == 4  # the command line over all
     w = parse("worker", "--preset", "tuned", "--env", "LunarLander-v3")
-    assert (w.envs, w.minibatches) == (8, 128)
+    assert (w.envs, w.minibatches) == (16, 256)  # a worker alone takes the run's values
 
 
 # --------------------------------------------------------------------------- vector rollouts
@@ -190,3 +199,13 @@ def test_batched_sampler_log_probs_are_the_policys(env_id, kwargs):
     mode = policy.sampler().mode(x)
     out = policy.actor(torch.from_numpy(x)).detach().numpy()
     assert np.array_equal(mode, out.argmax(1)) if policy.discrete else np.allclose(mode, out, atol=1e-5)
+
+
+def test_the_docs_show_the_presets_table_of_the_code():
+    from pathlib import Path
+
+    from rlps.worker.presets import table
+
+    text = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
+    block = text.split("<!-- presets table: rlps train --help -->\n```\n", 1)[1].split("```", 1)[0]
+    assert block.strip() == table().split("\n\n")[0].strip()

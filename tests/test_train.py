@@ -60,7 +60,7 @@ def test_cartpole_learns_through_the_server_with_the_paper_preset(tmp_path):
 
 
 def test_the_tuned_preset_solves_cartpole_by_evaluation_and_training(tmp_path):
-    """The default (tuned) preset, 2 workers of 16 envs: an evaluation of 10 deterministic episodes
+    """The default (tuned) preset, 2 workers of 8 envs: an evaluation of 10 deterministic episodes
     and the last 10 training episodes both reach 475 within 200k env steps (the issue's bar)."""
     run_dir, done = train(tmp_path, "--workers", "2", "--seed", "0", "--eval-every", "5000", "--stop-rule", "both",
                           "--max-rounds", "0", "--max-env-steps", "200000")
@@ -72,11 +72,11 @@ def test_the_tuned_preset_solves_cartpole_by_evaluation_and_training(tmp_path):
     assert all(len(e["returns"]) == 10 and e["eval_seconds"] > 0 for e in evals)
     steps = [e["env_steps"] for e in evals]
     assert steps == sorted(steps) and all(b // 5000 > a // 5000 for a, b in zip(steps, steps[1:]))
-    assert done["env_steps"] <= 200_000 + 2 * 16 * 32 and done["eval_seconds"] > 0
+    assert done["env_steps"] <= 200_000 + 2 * 8 * 32 and done["eval_seconds"] > 0
     rows = [json.loads(line) for line in (run_dir / "rounds.jsonl").read_text().splitlines()]
-    # 16 envs x 32 steps per worker; steps that only autoreset an env are no transitions, so a
-    # rollout takes up to 15 more (one step of the 16) to count 512 of them
-    assert 2 * 16 * 32 <= rows[0]["round_env_steps"] < 2 * (16 * 32 + 16)
+    # the preset's 16 envs x 32 steps split over 2 workers; steps that only autoreset an env are
+    # no transitions, so a rollout takes up to 7 more (one step of the 8) to count 256 of them
+    assert 2 * 8 * 32 <= rows[0]["round_env_steps"] < 2 * (8 * 32 + 8)
     assert all(w["metrics"]["episodes"] >= 0 for w in rows[0]["workers"])
 
 

@@ -7,8 +7,10 @@ at least 2 episodes and 2,000 steps, K = 10 full-batch epochs, the server's Adam
 ``--preset tuned`` (``rlps train``'s default) picks the family of ``--env`` below. Each
 starts from the RL Baselines3 Zoo's published PPO hyperparameters (``hyperparams/ppo.yml``
 of DLR-RM/rl-baselines3-zoo, commit 22e3ff2, read 2026-12-22) and maps them onto this
-design: a worker steps ``envs`` environments for ``n_steps`` each (the rollout), every
-minibatch is one round at the barrier, and k workers bring k times the data of a round.
+design: the run steps ``envs`` environments for ``n_steps`` each (the rollout), every
+minibatch is one round at the barrier, and ``rlps train --workers k`` splits the
+environments and the rollout over the k workers (``Preset.split``), each worker cutting
+its share into minibatches of the preset's size.
 Where a row differs from the Zoo it says so and why (measured with ``rlps train``).
 
 A preset sets flag defaults only: a flag on the command line, in ``--config`` or in
@@ -34,6 +36,22 @@ class Preset:
     source: str                    # where the values come from
     values: Mapping[str, Any]
 
+    def split(self, workers: int, envs: int | None = None) -> dict[str, Any]:
+        """The values for one of ``workers`` workers. A tuned preset's environments and rollout
+        steps are the run's: k workers share them (each steps envs/k environments, or
+        ``envs`` when that is given, for the preset's steps each), and each cuts its share
+        into minibatches of the preset's size, or takes it whole when it is smaller
+        (CartPole's full batch). So more workers collect the same rollout k times faster,
+        and a round merges the preset's batch (full-batch presets) or k of its minibatches
+        (half the rounds a rollout with 2 workers). The paper's rollout rule is per worker
+        (each at least 2 episodes and 2,000 steps), as in the paper."""
+        v = dict(self.values)
+        if v["min_episodes"] == 0:
+            steps, batch = v["min_steps"] // v["envs"], v["min_steps"] // v["minibatches"]
+            n = int(envs) if envs else max(1, v["envs"] // max(1, int(workers)))
+            v.update(envs=n, min_steps=n * steps, minibatches=max(1, n * steps // batch))
+        return v
+
     def rollout(self) -> str:
         v = self.values
         return f"{v['envs']} x {v['min_steps'] // v['envs']}"
@@ -55,19 +73,18 @@ TUNED: tuple[Preset, ...] = (
             "gamma": 0.98, "gae_lambda": 0.8, "ent_coef": 0.0, "clip_coef": 0.2, "obs_norm": "off"}),
     Preset("lunarlander", ("LunarLander",),
            f"{ZOO} LunarLanderContinuous-v3 (16 envs x 1024 steps, batch 64, 4 epochs, lr 3e-4, gamma 0.999, "
-           "lambda 0.98, entropy 0.01); 8 envs a worker, so that 2 workers collect the Zoo's 16 x 1024 (one "
-           "worker with 8 solved seed 1 in 254k env steps, with 16 in 475k)",
-           {"envs": 8, "min_steps": 8 * 1024, "min_episodes": 0, "epochs": 4, "minibatches": 128, "lr": 3e-4,
+           "lambda 0.98, entropy 0.01)",
+           {"envs": 16, "min_steps": 16 * 1024, "min_episodes": 0, "epochs": 4, "minibatches": 256, "lr": 3e-4,
             "gamma": 0.999, "gae_lambda": 0.98, "ent_coef": 0.01, "clip_coef": 0.2, "obs_norm": "off"}),
     Preset("bipedalwalker", ("BipedalWalker",),
            f"{ZOO} BipedalWalker-v3 (32 envs x 2048 steps, batch 64, 10 epochs, lr 3e-4, gamma 0.999, clip 0.18, "
-           "observations normalised); 16 envs x 1024 per worker, batch 256: the same data per round with 2 workers",
+           "observations normalised); 16 envs x 1024 and batch 256: a quarter of the rounds a rollout",
            {"envs": 16, "min_steps": 16 * 1024, "min_episodes": 0, "epochs": 10, "minibatches": 64, "lr": 3e-4,
             "gamma": 0.999, "gae_lambda": 0.95, "ent_coef": 0.0, "clip_coef": 0.18, "obs_norm": "on"}),
     Preset("mujoco", ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid", "Swimmer", "Reacher",
                       "InvertedPendulum", "InvertedDoublePendulum", "Pusher"),
            f"{ZOO} defaults for MuJoCo (SB3's PPO defaults: 2048 steps, batch 64, 10 epochs, lr 3e-4, "
-           "observations normalised); 8 envs x 256 steps per worker",
+           "observations normalised), as 8 envs x 256 steps",
            {"envs": 8, "min_steps": 8 * 256, "min_episodes": 0, "epochs": 10, "minibatches": 32, "lr": 3e-4,
             "gamma": 0.99, "gae_lambda": 0.95, "ent_coef": 0.0, "clip_coef": 0.2, "obs_norm": "on"}),
     Preset("default", ("",),
