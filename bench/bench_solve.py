@@ -180,7 +180,15 @@ def run_one(system: str, task: Task, seed: int, max_seconds: float, run_dir: Pat
             "wall_total": wall_total, "env_steps_total": done.get("env_steps"),
             "reason": done.get("reason", f"no done.json (exit {rc})"), "returncode": rc,
             "torch_threads": done.get("torch_threads"), "load_at_launch": load,
-            "run_dir": str(run_dir), "argv": argv}
+            "run_dir": "/".join(run_dir.parts[-2:]), "argv": portable(argv, run_dir)}
+
+
+def portable(argv: list[str], run_dir: Path) -> list[str]:
+    """The command as a reader can run it: no path of this machine (python, the run folder,
+    the repository) in the JSON lines that docs/results/bench keeps."""
+    repo = str(Path(__file__).resolve().parents[1]) + "/"
+    base = str(run_dir.parents[1]) + "/"
+    return ["python", *(a.replace(base, "").replace(repo, "") for a in argv[1:])]
 
 
 def fmt(xs: list[float], digits: int = 1) -> str:
@@ -256,7 +264,7 @@ def main() -> None:
     out = a.out or work / "runs.jsonl"
     out.parent.mkdir(parents=True, exist_ok=True)
     names = list(ALL) if a.task == "all" else [a.task]
-    print(f"run folders under {work}; JSON lines to {out}; {os.cpu_count()} CPUs", flush=True)
+    print(f"{os.cpu_count()} CPUs; run folders and JSON lines (--work-dir, --out) as given", flush=True)
     tables = []
     for name in names:
         task = TASKS[name]

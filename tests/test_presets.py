@@ -209,3 +209,19 @@ def test_the_docs_show_the_presets_table_of_the_code():
     text = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
     block = text.split("<!-- presets table: rlps train --help -->\n```\n", 1)[1].split("```", 1)[0]
     assert block.strip() == table().split("\n\n")[0].strip()
+
+
+def test_async_vector_envs_collect_the_same_rollout_as_sync():
+    """--vector async steps each env in a subprocess of its own: same seeds, same rollout."""
+    def rollout(mode: str):
+        envs = make_envs("LunarLander-v3", {"continuous": True}, 3, mode)
+        try:
+            policy = build_policy("small", envs.single_observation_space, envs.single_action_space, 4)
+            cfg = PPOConfig(envs=3, min_steps=300, min_episodes=1)
+            return collect_rollout(policy, VectorState.start(envs, 9), cfg, np.random.default_rng(2))
+        finally:
+            envs.close()
+
+    a, b = rollout("sync"), rollout("async")
+    assert len(a) == len(b) and a.episode_returns == b.episode_returns
+    assert torch.equal(a.obs, b.obs) and torch.equal(a.actions, b.actions) and np.array_equal(a.rewards, b.rewards)

@@ -311,9 +311,9 @@ def collect_vector_rollout(
     space = envs.single_action_space
     box = isinstance(space, gym.spaces.Box)
 
-    def prep(o: np.ndarray) -> np.ndarray:
+    def prep(o: np.ndarray) -> np.ndarray:  # a copy: a VectorEnv may reuse its observation buffer
         o = np.asarray(o).reshape(o.shape[0], -1)
-        return obs_norm.batch(o) if obs_norm is not None else o.astype(np.float32, copy=False)
+        return obs_norm.batch(o) if obs_norm is not None else o.astype(np.float32)
 
     xs, acts, logps, rews, terms, ends, lives = [], [], [], [], [], [], []
     finals: dict[tuple[int, int], np.ndarray] = {}  # (step, env) -> normalised final obs of a truncation
