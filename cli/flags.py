@@ -430,7 +430,8 @@ def worker_training() -> Group:
                               "advantage actor-critic; impala: V-trace actor-critic. a3c and impala push once per "
                               "--n-steps segment and need a server in --mode async (rlps train sets it)",
              choices=("ppo", "a3c", "impala")),
-        Flag("--n-steps", 20, "a3c / impala: env steps per segment (one push each)", type=positive_int),
+        Flag("--n-steps", 20, "a3c / impala: env steps per segment and environment (one push each)",
+             type=positive_int),
         Flag("--rho-bar", 1.0, "impala: V-trace truncation of the importance weight rho_t", type=positive_float),
         Flag("--c-bar", 1.0, "impala: V-trace truncation of the trace coefficients c_i", type=positive_float),
         *ppo,
@@ -558,7 +559,7 @@ def preset_defaults(p: argparse.ArgumentParser, argv: Sequence[str], flags: Mapp
     from rlps.worker.presets import resolve
 
     pre = argparse.ArgumentParser(add_help=False)
-    for f in ("--config", "--preset", "--env", "--workers", "--envs"):
+    for f in ("--config", "--preset", "--env", "--workers", "--envs", "--algo"):
         if f.lstrip("-") in flags:
             pre.add_argument(f, default=None)
     given, _ = pre.parse_known_args(list(argv))
@@ -566,8 +567,10 @@ def preset_defaults(p: argparse.ArgumentParser, argv: Sequence[str], flags: Mapp
     pick = lambda dest: getattr(given, dest, None) or config.get(dest) or p.get_default(dest)  # noqa: E731
     values: dict[str, Any] = {}
     if "preset" in flags:
-        try:
-            preset = resolve(str(pick("preset")), str(pick("env") or ""))
+        try:  # the tuned presets are PPO's: a3c and impala keep the settings they were tested with
+            name = str(pick("preset"))
+            preset = resolve(name if name != "tuned" or (pick("algo") or "ppo") == "ppo" else "paper",
+                             str(pick("env") or ""))
         except ValueError as e:
             raise UsageError(f"--preset: {e}") from None
         workers = int(pick("workers") or 1) if "workers" in flags else 1

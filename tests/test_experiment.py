@@ -38,7 +38,7 @@ import argparse, json, os, subprocess, sys, time
 p = argparse.ArgumentParser()
 p.add_argument("--run-dir", required=True)
 p.add_argument("--no-progress", action="store_true")
-for flag in ("--env", "--env-kwargs", "--aggregator", "--net"):
+for flag in ("--env", "--env-kwargs", "--aggregator", "--net", "--preset"):
     p.add_argument(flag)
 for flag in ("--seed", "--workers", "--max-rounds", "--max-env-steps"):
     p.add_argument(flag, type=int, default=0)  # budgets: 0 = none, as in rlps train

@@ -99,9 +99,14 @@ def test_environment_runs_rounds(make_server, tmp_path, env_id, kwargs, net, agg
     assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws), [(r["round"], r["env_steps"], [(x["id"], x["env_steps"]) for x in r["workers"]]) for r in recs]
     for r in recs:
         assert all(math.isfinite(x["reward"]) and math.isfinite(x["loss"]) for x in r["workers"])
-        # each push carries its update's PPO diagnostics (explained variance only when finite)
+        # each push carries its update's PPO diagnostics (explained variance only when finite);
+        # a rollout's first push also says how many episodes its reward is the mean of
         for x in r["workers"]:
-            assert set(DIAGNOSTICS) - {"explained_variance"} <= set(x["metrics"]) <= set(DIAGNOSTICS), x
+            first = x["env_steps"] > 0
+            assert set(DIAGNOSTICS) - {"explained_variance"} <= set(x["metrics"]) - {"episodes"}, x
+            assert set(x["metrics"]) <= set(DIAGNOSTICS) | ({"episodes"} if first else set()), x
+            if first:
+                assert x["metrics"]["episodes"] >= 2  # the paper's rule: at least 2 a rollout
         assert r["metrics"] == pytest.approx(
             {k: np.mean([x["metrics"][k] for x in r["workers"] if k in x["metrics"]]) for k in r["metrics"]})
     # the reward pushed with a rollout is the mean return of its finished episodes

@@ -13,6 +13,9 @@ environments and the rollout over the k workers (``Preset.split``), each worker 
 its share into minibatches of the preset's size.
 Where a row differs from the Zoo it says so and why (measured with ``rlps train``).
 
+The tuned presets are PPO's: ``--algo a3c|impala`` with ``--preset tuned`` takes the paper's
+settings, which those algorithms were tested with.
+
 A preset sets flag defaults only: a flag on the command line, in ``--config`` or in
 ``RLPS_<FLAG>`` wins. ``rlps train --help`` prints ``table()``.
 

@@ -298,7 +298,8 @@ class Worker:
                     raise RlpsClientError(grpc.StatusCode.FAILED_PRECONDITION,
                                           f"--algo {cfg.algo} needs a server in async mode (rlps server --mode "
                                           f"async); this one runs {info.settings.mode!r}")
-                segments = dataclasses.replace(cfg.ppo, min_episodes=0, min_steps=cfg.n_steps)  # exactly n steps
+                # exactly n steps per environment
+                segments = dataclasses.replace(cfg.ppo, min_episodes=0, min_steps=cfg.n_steps * n)
                 self.loop(client, env, policy, norm, gen, segments, self.segment_round)
             else:
                 self.loop(client, env, policy, norm, gen, cfg.ppo, self.fedavg_round if fedavg else self.gradient_rounds)
