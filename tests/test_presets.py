@@ -90,7 +90,7 @@ def test_tuned_presets_follow_the_env_family_and_every_flag_given_wins(monkeypat
     assert (c.preset, c.lr, c.envs, c.min_steps) == ("paper", 0.02, 1, 2000)
     assert parse("train", "--config", str(cfg), "--preset", "cartpole").envs == 4  # the command line over all
     a3c = parse("train", "--algo", "a3c")  # the tuned presets are PPO's
-    assert (a3c.envs, a3c.min_steps, a3c.lr) == (1, 2000, 5e-3)
+    assert (a3c.envs, a3c.min_steps, a3c.epochs) == (1, 2000, 10)
     w = parse("worker", "--preset", "tuned", "--env", "LunarLander-v3")
     assert (w.envs, w.minibatches) == (16, 256)  # a worker alone takes the run's values
 
