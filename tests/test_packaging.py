@@ -102,7 +102,7 @@ def test_core_has_none_of_the_extras():
     assert "mujoco==4.0.1" in extras["worker"]
     assert {dist_name(r) for r in extras["experiments"]} == EXPERIMENT_DISTS
     assert "arch>=7,<8" in extras["experiments"] and "pandas<3" in extras["experiments"]
-    assert {dist_name(r) for r in extras["bench"]} == {"ray", "py-spy"}
+    assert {dist_name(r) for r in extras["bench"]} == {"ray", "py-spy", "stable-baselines3"}
 
 
 def test_dev_and_all_pull_in_worker_and_experiments():

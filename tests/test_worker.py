@@ -135,7 +135,9 @@ def test_fedavg_pushes_parameters(make_server, tmp_path):
     for r in recs:
         assert all(x["samples"] == x["env_steps"] >= 200 for x in r["workers"])
         # the mean diagnostics of the local epochs: after 2 Adam steps the policy has moved
-        assert all(x["metrics"]["approx_kl"] > 0 and set(x["metrics"]) <= set(DIAGNOSTICS) for x in r["workers"])
+        assert all(x["metrics"]["approx_kl"] > 0 and set(x["metrics"]) <= {*DIAGNOSTICS, "episodes"}
+                   for x in r["workers"])
+        assert all(x["metrics"]["episodes"] >= 2 for x in r["workers"])  # the rollout's, with its reward
     assert recs[-1]["env_steps"] == sum(w.env_steps for w in ws), [(r["round"], r["env_steps"], [(x["id"], x["env_steps"]) for x in r["workers"]]) for r in recs]
 
 
