@@ -6,10 +6,12 @@ model (4 MB), sum rule, sgd: a 30 s soak in which every round must have all 64 p
 must keep closing with no worker counted twice. In both, the server's open descriptors
 must come back to their count before the workers connected, and its RSS must not climb:
 the Theil-Sen slope (robust to one spike) over the second half of the run stays below
-SLOPE_LIMIT MiB/min.
+SLOPE_LIMIT MiB/min. Both runs last 30 s, so that the second half starts after the warm-up
+(the churn run's 20 s gave slopes of 121 and 200 MiB/min in two full-suite CI runs on
+2026-12-22, where it passed alone).
 That bound is generous because a short window is noisy; it still catches a model-sized
-(4 MB) leak per round, which at about one round per second is ~240 MiB/min. The runs are 30 and
-20 s because the server's RSS climbs about 150 MB while its buffers and the 64 connections warm
+(4 MB) leak per round, which at about one round per second is ~240 MiB/min. The runs are 30 s
+because the server's RSS climbs about 150 MB while its buffers and the 64 connections warm
 up (measured: 315 -> 460 MB, flat from about 8 s on); over the 7 s second half of a 15 s soak the
 slope of a leak-free server measured -73 to +184 MiB/min (the last on a loaded CI machine).
 """
@@ -53,7 +55,7 @@ def test_soak_every_round_has_every_push():
 
 
 def test_churn_rounds_keep_closing():
-    s = load.run(workers=WORKERS, seconds=20, procs=2, churn=True, churn_rate=0.1, sample_every=0.5,
+    s = load.run(workers=WORKERS, seconds=30, procs=2, churn=True, churn_rate=0.1, sample_every=0.5,
                  settle=10.0, barrier_timeout=10.0)
     _common(s)
     assert s["churn"]["leaves_and_rejoins"] > 0, s["churn"]
