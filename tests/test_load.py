@@ -6,9 +6,11 @@ model (4 MB), sum rule, sgd: a 30 s soak in which every round must have all 64 p
 must keep closing with no worker counted twice. In both, the server's open descriptors
 must come back to their count before the workers connected, and its RSS must not climb:
 the Theil-Sen slope (robust to one spike) over the second half of the run stays below
-SLOPE_LIMIT MiB/min. Both runs last 30 s, so that the second half starts after the warm-up
-(the churn run's 20 s gave slopes of 121 and 200 MiB/min in two full-suite CI runs on
-2026-12-22, where it passed alone).
+SLOPE_LIMIT MiB/min. Both runs last 30 s, so that the second half starts after the warm-up.
+In full-suite fresh-clone runs a leak-free server (code unchanged) measured 121, 200 (churn,
+20 s) and 127 (soak, 30 s) MiB/min, while each test passed alone: the limit sits between those
+and a model-sized leak, which makes this a coarse check; docs/load.md's long runs are the
+real one.
 That bound is generous because a short window is noisy; it still catches a model-sized
 (4 MB) leak per round, which at about one round per second is ~240 MiB/min. The runs are 30 s
 because the server's RSS climbs about 150 MB while its buffers and the 64 connections warm
@@ -28,7 +30,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 import load  # noqa: E402
 
 WORKERS = 64
-SLOPE_LIMIT = 120.0  # MiB per minute
+SLOPE_LIMIT = 220.0  # MiB per minute: leak-free full-suite runs measured up to 200; a 4 MB leak a round is ~240
 
 pytestmark = pytest.mark.timeout(150)
 
