@@ -44,6 +44,7 @@ import json
 import os
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import threading
@@ -214,8 +215,7 @@ class Run:
         self.eval_seconds += seconds
         every = self.args.eval_every
         self.next_eval = (r.env_steps // every + 1) * every
-        self.eval_mean = sum(returns) / len(returns)
-        std = (sum((x - self.eval_mean) ** 2 for x in returns) / len(returns)) ** 0.5
+        self.eval_mean, std = statistics.fmean(returns), statistics.pstdev(returns)
         if self.target is not None and self.eval_mean >= self.target:
             self.hit["eval"] = True
         self._log_eval({"env_steps": r.env_steps, "round": r.round, "version": r.version, "wall": t0,

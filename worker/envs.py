@@ -78,6 +78,22 @@ def make_envs(env_id: str, env_kwargs: dict[str, Any] | None, n: int, mode: str 
         raise ValueError(f"--vector must be one of {', '.join(VECTOR_MODES)}, got {mode!r}")
     return gym.make_vec(env_id, num_envs=int(n), vectorization_mode=mode, **(env_kwargs or {}))
 
+
+def make_worker_envs(env_id: str, env_kwargs: dict[str, Any] | None, n: int, mode: str = "sync",
+                     seed: int | None = None) -> gym.Env | gym.vector.VectorEnv:
+    """What a worker steps: one env (``n == 1``, the paper's loop) or a VectorEnv of ``n``."""
+    if n == 1:
+        return make_env(env_id, env_kwargs, seed)
+    envs = make_envs(env_id, env_kwargs, n, mode)
+    seed_env(envs, seed)
+    return envs
+
+
+def spaces(env: gym.Env | gym.vector.VectorEnv) -> tuple[gym.Space, gym.Space]:
+    """(observation space, action space) of ONE environment, whether ``env`` is one or a vector."""
+    return (getattr(env, "single_observation_space", env.observation_space),
+            getattr(env, "single_action_space", env.action_space))
+
 def seed_env(env: gym.Env, seed: int | None) -> None:
     """Seed the spaces now and the env at its first reset (``first_reset``)."""
     if seed is not None:

@@ -31,6 +31,7 @@ class Evaluator:
         self.episodes = int(episodes)
         self.box = isinstance(self.env.action_space, gym.spaces.Box)
         self.started = False  # the first reset takes the seed
+        self.normalise = False
 
     def load(self, tensors: Mapping[str, Any]) -> None:
         """Copy the run's parameters (and observation statistics, if it has them)."""

@@ -19,7 +19,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rlps.worker.envs import ObsNorm, make_env, make_envs, seed_env
+from rlps.worker.envs import ObsNorm, make_worker_envs, spaces
 from rlps.worker.nets import build_policy
 from rlps.worker.ppo import PPOConfig, collect_rollout, optimizer_step, ppo_update, start_state
 
@@ -55,13 +55,8 @@ def train_local(
     cfg = cfg or PPOConfig()
     # Seeds as a worker of index 0 would derive them: net from the run seed, the rest per worker.
     wseed = np.random.SeedSequence([seed, 0]).generate_state(2)
-    if cfg.envs == 1:
-        env = make_env(env_id, env_kwargs, int(wseed[0]))
-    else:
-        env = make_envs(env_id, env_kwargs, cfg.envs, cfg.vector)
-        seed_env(env, int(wseed[0]))
-    policy = build_policy(net, getattr(env, "single_observation_space", env.observation_space),
-                          getattr(env, "single_action_space", env.action_space), seed)
+    env = make_worker_envs(env_id, env_kwargs, cfg.envs, cfg.vector, int(wseed[0]))
+    policy = build_policy(net, *spaces(env), seed)
     gen = np.random.default_rng(int(wseed[1]))
     norm = ObsNorm(policy.obs_dim) if obs_norm else None
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=cfg.adam_eps)

@@ -62,7 +62,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_env, make_envs, seed_env
+from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_worker_envs, seed_env, spaces
 from rlps.worker.nets import ActorCritic, build_policy, parameter_count
 from rlps.worker.ppo import (
     DIAGNOSTICS,
@@ -247,10 +247,8 @@ class Worker:
             print(f"rlps worker metrics on :{self.metrics_port}", flush=True)
 
         n = cfg.ppo.envs
-        env = make_env(cfg.env_id, cfg.env_kwargs, None) if n == 1 else make_envs(cfg.env_id, cfg.env_kwargs, n,
-                                                                                      cfg.ppo.vector)
-        obs_space = getattr(env, "single_observation_space", env.observation_space)
-        act_space = getattr(env, "single_action_space", env.action_space)
+        env = make_worker_envs(cfg.env_id, cfg.env_kwargs, n, cfg.ppo.vector)
+        obs_space, act_space = spaces(env)
         norm = ObsNorm(int(np.prod(obs_space.shape))) if cfg.use_obs_norm() else None
         shape_policy = build_policy(cfg.net, obs_space, act_space, 0)
         client = ParameterServerClient(
