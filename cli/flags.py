@@ -258,20 +258,24 @@ def _rules() -> list[str]:
 
 
 def _optimizers() -> list[str]:
-    from rlps.server.model import OPTIMIZERS
+    from rlps.server.settings import OPTIMIZERS
 
     return list(OPTIMIZERS)
 
 
 def _nets() -> list[str]:
-    from rlps.worker.nets import NET_SIZES
+    from rlps.worker.config import NET_SIZES
 
     return sorted(NET_SIZES)
 
 
 # Flags that several groups share (one definition, the same meaning everywhere).
 TOKEN = Flag("--token", None, "bearer token: the server requires it on every call, clients send it")
-SERVER_ADDR = Flag("--server", "localhost:50051", "address HOST:PORT of the rlps server", metavar="HOST:PORT")
+#: ``--server -``: the worker reads HOST:PORT from the first line of standard input.
+FROM_STDIN = "-"
+SERVER_ADDR = Flag("--server", "localhost:50051", "address HOST:PORT of the rlps server; '-': read it from the first "
+                   "line of standard input (a launcher that starts its workers before its server)",
+                   metavar="HOST:PORT")
 
 SERVER_TRANSPORT = Group("server transport", (
     Flag("--host", "0.0.0.0", "address to bind"),
@@ -410,8 +414,8 @@ PPO_FLAGS: dict[str, tuple[str, str, Callable[[str], Any] | None]] = {
 def worker_training() -> Group:
     """Environment, network and PPO flags: what every worker of a run must agree on, so
     `rlps train` hands exactly these to its workers. Built on first use: the defaults come
-    from `PPOConfig` (which imports torch and gymnasium)."""
-    from rlps.worker.ppo import PPOConfig
+    from `PPOConfig`."""
+    from rlps.worker.config import PPOConfig
 
     defaults = PPOConfig()
     ppo = tuple(Flag(flag, getattr(defaults, f.name), help_, type=kind,

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import os
 import shutil
@@ -50,18 +51,21 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rlps.cli import flags
 from rlps.cli.flags import NO_TARGET, CommandError
 from rlps.cli.procs import stop_processes
-from rlps.server import checkpoint
-from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.cli import settings_from
-from rlps.server.core import RoundRecord
+from rlps.server.settings import ServerConfig
+
+if TYPE_CHECKING:
+    from rlps.server.app import ServerHandle
+    from rlps.server.core import RoundRecord
 
 
 def _worker_cli():
-    from rlps.worker import cli as worker_cli  # imports torch and gymnasium: only when training
+    from rlps.worker import cli as worker_cli  # imports gymnasium: only when training
 
     return worker_cli
 
@@ -89,7 +93,7 @@ def prepare(p: argparse.ArgumentParser, argv: list[str]) -> None:
 def resolve_mode(args: argparse.Namespace) -> None:
     """The server's --mode follows the workers' --algo unless given: a3c and impala push once per
     segment with no barrier, so they need async; ppo defaults to sync (async PPO works too)."""
-    from rlps.worker.worker import ASYNC_ALGOS
+    from rlps.worker.config import ASYNC_ALGOS
 
     algo = getattr(args, "algo", "ppo")
     if getattr(args, "mode", None) is None:
@@ -276,41 +280,57 @@ class Run:
                            round_log=str(self.dir / "rounds.jsonl"), tensorboard=self.tensorboard,
                            local_session=a.local_session)
         (self.dir / "evals.jsonl").unlink(missing_ok=True)
-        if a.eval_every:
-            from rlps.worker.evaluate import Evaluator
+        # The workers start first: their imports (torch, ~2 s) overlap this process's and the
+        # server's start-up, and each waits for the address on its standard input
+        # (`rlps worker --server -`). The flags were checked without torch (`check`).
+        self._start_workers()
+        try:
+            from rlps.server.app import ServerHandle
 
-            self.evaluator = Evaluator(a.env, _worker_cli().parse_env_kwargs(a.env_kwargs), a.net, a.seed + 10_000,
-                                       a.eval_episodes)
-        try:
-            server = ServerHandle(cfg).start()
-        except OSError as e:  # the port is taken, the run folder is not writable, ...
-            raise CommandError(f"the server did not start: {e}") from e
-        self.core = server.core
-        server.call(lambda: server.core.listeners.append(self.on_round))
-        # SIGTERM (a scheduler, `rlps experiment`) stops the run like Ctrl-C: workers leave, results are written.
-        main = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGTERM, lambda *_: self._finish("terminated (SIGTERM)")) if main else None
-        try:
-            self._start_workers(server.address)
-            self._wait()
+            if a.eval_every:
+                from rlps.worker.evaluate import Evaluator
+
+                self.evaluator = Evaluator(a.env, _worker_cli().parse_env_kwargs(a.env_kwargs), a.net,
+                                           a.seed + 10_000, a.eval_episodes)
+            try:
+                server = ServerHandle(cfg).start()
+            except OSError as e:  # the port is taken, the run folder is not writable, ...
+                raise CommandError(f"the server did not start: {e}") from e
+            self.core = server.core
+            server.call(lambda: server.core.listeners.append(self.on_round))
+            # SIGTERM (a scheduler, `rlps experiment`) stops the run like Ctrl-C: workers leave, results are written.
+            main = threading.current_thread() is threading.main_thread()
+            previous = signal.signal(signal.SIGTERM, lambda *_: self._finish("terminated (SIGTERM)")) if main else None
+            try:
+                self._send_address(server.address)
+                self._wait()
+            finally:
+                if main:
+                    signal.signal(signal.SIGTERM, previous)
+                self._stop_workers()
+                server.stop()
         finally:
-            if main:
-                signal.signal(signal.SIGTERM, previous)
-            self._stop_workers()
-            server.stop()
+            self._stop_workers()  # the server did not start: the workers read end-of-file and exit
         return self._write_results(server)
 
-    def _start_workers(self, address: str) -> None:
+    def _start_workers(self) -> None:
         argv = worker_argv(self.args)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(var, "1")  # N workers share this machine's cores: no thread pools each
         for i in range(self.args.workers):
             log = open(self.dir / f"worker-{i}.log", "w")
-            cmd = [sys.executable, "-m", "rlps.cli", "worker", "--server", address, "--name", f"worker-{i}",
+            cmd = [sys.executable, "-m", "rlps.cli", "worker", "--server", flags.FROM_STDIN, "--name", f"worker-{i}",
                    "--seed", str(self.args.seed), *argv]
-            self.procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                               start_new_session=True))
+            self.procs.append(subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT,
+                                               env=env, start_new_session=True, text=True))
+
+    def _send_address(self, address: str) -> None:
+        """The server listens and the round listener is in place: tell every worker where."""
+        for p in self.procs:
+            with contextlib.suppress(BrokenPipeError):  # it already exited: _wait sees it
+                p.stdin.write(address + "\n")
+                p.stdin.close()
 
     def _wait(self) -> None:
         a = self.args
@@ -351,9 +371,14 @@ class Run:
         return f"preset {a.preset}" if a.preset != "tuned" else f"preset tuned ({resolve(a.preset, a.env).family})"
 
     def _stop_workers(self) -> None:
+        for p in self.procs:  # a worker still waiting for the address reads end-of-file and exits
+            with contextlib.suppress(BrokenPipeError):
+                p.stdin.close()
         stop_processes(self.procs, grace=15)
 
     def _write_results(self, server: ServerHandle) -> int:
+        from rlps.server import checkpoint
+
         ckpt = checkpoint.latest(self.dir / "checkpoints")
         if ckpt is not None:
             shutil.copyfile(ckpt, self.dir / "final.safetensors")

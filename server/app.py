@@ -23,39 +23,18 @@ from prometheus_client import start_http_server
 
 from rlps.channel import SERVER_OPTIONS
 from rlps.server import checkpoint
-from rlps.server.core import ParameterServerCore, RoundRecord, Settings
+from rlps.server.core import ParameterServerCore, RoundRecord
 from rlps.server.interceptor import ServerInterceptor
 from rlps.server.socket_sessions import SocketSessions
 from rlps.server.metrics import CallMetrics, ServerMetrics
 from rlps.server.model import warm_up
 from rlps.server.servicer import ParameterServerServicer, add_to_server
+from rlps.server.settings import ServerConfig, Settings  # noqa: F401  (Settings: re-exported)
 from rlps.v1 import parameter_server_pb2 as pb
 
 log = logging.getLogger("rlps.server")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["ParameterServer"].full_name
 
-
-@dataclass
-class ServerConfig:
-    settings: Settings
-    host: str = "0.0.0.0"
-    port: int = 50051
-    metrics_port: int = 0  # 0: no metrics endpoint; -1: any free port
-    checkpoint_dir: str | None = None
-    checkpoint_interval: int = 10
-    resume: bool = False
-    round_log: str | None = None
-    tensorboard: str | None = None  # folder for TensorBoard event files (scalars per round)
-    tls_cert: str | None = None
-    tls_key: str | None = None
-    tls_client_ca: str | None = None
-    token: str | None = None
-    #: With shared memory: serve the Session protocol on a Unix socket too (server/socket_sessions.py).
-    local_session: bool = True
-    #: Without TLS: serve the Session protocol on a TCP port too (server/socket_sessions.py).
-    tcp_session: bool = True
-    #: Its port (0: any free one; give a fixed one where a Service or firewall must name it).
-    session_port: int = 0
 
 
 class RoundLog:
@@ -126,7 +105,10 @@ class ParameterServer:
             (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
         address = f"{self.cfg.host}:{self.cfg.port}"
         creds = _credentials(self.cfg)
-        self.port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+        try:  # grpcio raises RuntimeError where older ones returned 0
+            self.port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+        except RuntimeError:
+            self.port = 0
         if self.port == 0:
             raise OSError(f"could not bind {address}")
         # Before the first Join can arrive. The TCP port only without TLS: its frames are plaintext.

@@ -9,8 +9,7 @@ import os
 
 from rlps.cli.flags import ASYNC, BARRIER, CHECKPOINTS, SERVER_TRANSPORT, CommandError, UsageError
 from rlps.server import errors
-from rlps.server.app import ServerConfig, serve_forever
-from rlps.server.core import Settings
+from rlps.server.settings import ServerConfig, Settings
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,6 +57,8 @@ def check(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rlps.server.app import serve_forever  # torch and gRPC: only once the flags are good
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         asyncio.run(serve_forever(config_from(args)))

@@ -60,6 +60,7 @@ from rlps.server.records import (Ack, Joined, RoundRecord, Status, WorkerStatus,
                                  mean_metrics)
 from rlps.server.released import Released
 from rlps.server.rules import Robust, Update, make_rule
+from rlps.server.settings import Settings
 from rlps.server.sums import (BufferTooLarge, RoundBuffer, RoundSums, Run, all_finite, as_numeric as _numeric,
                               checked_norm, clip_scale, plan, push_norm)
 from rlps.v1 import parameter_server_pb2 as pb
@@ -75,103 +76,6 @@ _KNOWN_KINDS = frozenset(pb.UpdateKind.values())
 #: (750k, 3 MB), 8 workers, same host: 19.6-21.2 ms per round with a hop per push, 15.0-16.0
 #: inline (bench/bench_round.py, alternated, docs/benchmarks.md).
 _INLINE_STEP_BYTES = 1 << 22
-
-
-@dataclass
-class Settings:
-    """The run's settings (flags of `rlps server`)."""
-
-    barrier_size: int = 1
-    min_workers: int = 1
-    barrier_timeout: float = 60.0
-    aggregator: str = "l-weighted"
-    h: float | None = None
-    optimizer: str = "adam"
-    lr: float = 5e-3
-    seed: int = 0
-    header_timeout: float = 30.0
-    mode: str = "sync"
-    #: Offer the same-host shared-memory path to workers whose Join probe succeeds.
-    shm: bool = True
-    #: Bytes of staging buffers for pushes streaming at once (at least two buffers).
-    staging_bytes: int = 64 << 20
-    #: Scale every push down to this L2 norm (over its PARAMETER tensors) before it is folded.
-    clip_norm: float | None = None
-    #: trimmed-mean: the fraction of values dropped at each end, per coordinate.
-    trim_fraction: float = 0.1
-    #: krum: the number of liars tolerated, and multi-Krum's m (1: plain Krum).
-    krum_f: int = 1
-    krum_m: int = 1
-    #: The most memory a buffered rule (median, trimmed-mean, krum) may hold for a round's
-    #: updates (k rows of the model). 1 GiB: 8 workers of a 32M-parameter float32 model,
-    #: or 300 of the 750k "large" network, yet an OOM-safe bound on a small server host.
-    max_buffer_bytes: int = 1 << 30
-    #: "auto": the unscored rules (sum, avg) add float32 parameters in float32, as an
-    #: all-reduce does (3x faster folds at 10M parameters); "float64": every sum in float64.
-    #: The scored rules always sum in float64 (sums.RoundSums).
-    sum_dtype: str = "auto"
-    #: async mode: refuse a push computed on a version more than this behind the latest
-    #: (None: unbounded).
-    max_staleness: int | None = None
-    #: async mode: the score-weighted rules weigh a push against the scores of this many
-    #: latest pushes, itself included (None: barrier_size).
-    async_window: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.barrier_size < 1:
-            raise ValueError("--workers must be at least 1")
-        if not 1 <= self.min_workers:
-            raise ValueError("--min-workers must be at least 1")
-        if self.barrier_timeout <= 0:
-            raise ValueError("--barrier-timeout must be positive")
-        if self.h is not None and self.h <= 0:
-            raise ValueError("--h must be positive")
-        if self.mode not in ("sync", "async"):
-            raise ValueError(f"--mode must be sync or async, got {self.mode!r}")
-        if self.max_staleness is not None and self.max_staleness < 0:
-            raise ValueError(f"--max-staleness must be 0 or more, got {self.max_staleness}")
-        if self.async_window is not None and self.async_window < 1:
-            raise ValueError(f"--async-window must be at least 1, got {self.async_window}")
-        rule = make_rule(self.aggregator, **self.rule_options)  # fail early on an unknown rule or option
-        if self.mode == "async":
-            if rule.buffered:
-                raise ValueError(
-                    f"--aggregator {self.aggregator} is not available with --mode async: it needs a round's "
-                    f"k pushes at once; use sum, avg, r-weighted, l-weighted or their -normalized forms")
-            if rule.update_kind != "gradient":
-                raise ValueError(
-                    f"--aggregator {self.aggregator} is not available with --mode async: it averages the "
-                    f"parameters of a round's pushes; use sum, avg, r-weighted, l-weighted or their "
-                    f"-normalized forms")
-        if self.clip_norm is not None and not self.clip_norm > 0:
-            raise ValueError(f"--clip-norm must be positive, got {self.clip_norm}")
-        if self.clip_norm is not None and rule.update_kind != "gradient":
-            raise ValueError(f"--clip-norm clips gradients; --aggregator {self.aggregator} pushes parameters")
-        if self.max_buffer_bytes < 1:
-            raise ValueError("--max-buffer-bytes must be at least 1")
-        if self.sum_dtype not in ("auto", "float64"):
-            raise ValueError(f"--sum-dtype must be auto or float64, got {self.sum_dtype!r}")
-        if self.aggregator == "krum":
-            if self.barrier_size < 2 * self.krum_f + 3:
-                raise ValueError(
-                    f"krum with --krum-f {self.krum_f} needs --workers >= {2 * self.krum_f + 3} "
-                    f"(n > 2f + 2, Blanchard et al. 2017); got --workers {self.barrier_size}: add workers or "
-                    f"lower --krum-f")
-            if self.krum_m > self.barrier_size - self.krum_f:
-                raise ValueError(f"--krum-m {self.krum_m} would average liars in: at most --workers - --krum-f "
-                                 f"= {self.barrier_size - self.krum_f}")
-
-    @property
-    def rule_options(self) -> dict:
-        return {"trim_fraction": self.trim_fraction, "krum_f": self.krum_f, "krum_m": self.krum_m}
-
-    @property
-    def effective_h(self) -> float:
-        return float(self.h if self.h is not None else self.barrier_size)
-
-    @property
-    def effective_window(self) -> int:
-        return self.async_window if self.async_window is not None else self.barrier_size
 
 
 @dataclass

@@ -17,11 +17,11 @@ from torch.optim.adam import adam as _adam
 from torch.optim.sgd import sgd as _sgd
 
 from rlps.server.released import Released, ReleasedStore
+from rlps.server.settings import OPTIMIZERS
 from rlps.server.sums import all_finite
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
-OPTIMIZERS = ("adam", "sgd")
 
 _TORCH_DTYPES = {pb.FLOAT32: torch.float32, pb.FLOAT64: torch.float64,
                  pb.FLOAT16: torch.float16, pb.BFLOAT16: torch.bfloat16}

@@ -7,6 +7,7 @@ and exits 2; an unreachable server exits 1; `--debug` shows the traceback.
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -120,6 +121,27 @@ def test_worker_unreachable_server_fails_in_seconds():
     assert "cannot reach the server at 127.0.0.1:1" in line and "--server" in line
 
 
+def test_worker_reads_the_server_address_from_standard_input(make_server):
+    """`--server -`: the first line of stdin is the address (rlps train starts its workers
+    before its server); the worker joins and trains."""
+    server = make_server(workers=1, aggregator="avg")
+    out = subprocess.run([sys.executable, "-m", "rlps.cli", "worker", "--server", "-", "--max-rounds", "3",
+                          "--min-steps", "64", "--min-episodes", "1", "--epochs", "3"],
+                         input=server.address + "\n", capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert server.core.version == 3
+
+
+@pytest.mark.parametrize("stdin,status,expected", [
+    ("", 1, "--server -: standard input closed before a server address came"),
+    ("nowhere\n", 2, "--server 'nowhere' must be HOST:PORT"),
+])
+def test_worker_without_an_address_on_standard_input(stdin, status, expected):
+    out = subprocess.run([sys.executable, "-m", "rlps.cli", "worker", "--server", "-"], input=stdin,
+                         capture_output=True, text=True, timeout=120)
+    assert expected in error_line(out, "worker", status)
+
+
 def test_status_unreachable_server():
     t0 = time.monotonic()
     line = error_line(rlps("status", "--server", "127.0.0.1:1"), "status", 1)
@@ -150,8 +172,22 @@ def test_flags_module_imports_no_gymnasium_torch_or_matplotlib():
             "print(sorted(m for m in ('gymnasium', 'torch', 'matplotlib') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    # rlps.server.cli imports the server (torch: its optimizer), never gymnasium or matplotlib
-    assert "gymnasium" not in out.stdout and "matplotlib" not in out.stdout, out.stdout
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+@pytest.mark.parametrize("cmd", ["train", "worker", "server"])
+def test_flags_and_checks_import_no_torch(cmd):
+    """Building a command's flags and checking them stays free of torch, so that `rlps train`
+    starts its workers (whose imports take seconds) before it imports the server."""
+    code = ("import sys\n"
+            "from rlps.cli import _build\n"
+            f"argv = [{cmd!r}, '--env', 'CartPole-v1'] if {cmd!r} != 'server' else ['server']\n"
+            "parser, mod = _build(argv, argv[0])\n"
+            "mod.check(parser.parse_args(argv))\n"
+            "print('torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
 
 
 def parse(cmd: str, *argv: str):
@@ -213,3 +249,29 @@ def test_every_flag_has_help_and_one_env_variable():
             assert a.help, (cmd, a.option_strings)
             if a.option_strings[0] not in ("-h", "--debug") and not a.option_strings[0].startswith("--no-"):
                 assert "[env RLPS_" in a.help, (cmd, a.option_strings)
+
+
+def test_train_whose_server_cannot_start_stops_its_workers(tmp_path):
+    """The workers start before the server; when the server cannot bind its port the run
+    fails with one line and stops its worker."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        run_dir = tmp_path / "run"
+        out = rlps("train", "--port", str(port), "--run-dir", str(run_dir), "--no-progress", "--seed", "918273",
+                   cwd=tmp_path)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    # gRPC's own log line about the bind may come first
+    assert out.stderr.strip().splitlines()[-1] == (
+        f"rlps train: error: the server did not start: could not bind 127.0.0.1:{port}"), out.stderr
+    assert (run_dir / "worker-0.log").exists()  # it was started ...
+    left = []  # ... and is gone: no process of this run's worker command line is left
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            argv = cmdline.read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"worker" in argv and b"918273" in argv:
+            left.append(cmdline.parent.name)
+    assert not left, left

@@ -13,13 +13,14 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 from collections.abc import Container
 from dataclasses import fields
 from typing import Any
 
-from rlps.cli.flags import PPO_FLAGS, WORKER_CLIENT, Group, UsageError, one_line, port, worker_training
-from rlps.worker.ppo import PPOConfig
-from rlps.worker.worker import Worker, WorkerConfig
+from rlps.cli.flags import (FROM_STDIN, PPO_FLAGS, WORKER_CLIENT, CommandError, Group, UsageError, one_line, port,
+                            worker_training)
+from rlps.worker.config import PPOConfig, WorkerConfig
 
 #: ``--metrics-port`` values that ask for any free port (the kernel picks it; the worker prints it).
 ANY_PORT = ("-1", "auto")
@@ -143,9 +144,8 @@ def worker_config_from_args(args: argparse.Namespace) -> WorkerConfig:
 def check(args: argparse.Namespace) -> None:
     """Validate the flags, the PEM files and the environment before connecting."""
     cfg = worker_config_from_args(args)
-    host, _, port = cfg.server.rpartition(":")
-    if not host or not port.isdigit():
-        raise UsageError(f"--server {cfg.server!r} must be HOST:PORT, e.g. localhost:50051")
+    if cfg.server != FROM_STDIN:
+        check_address(cfg.server)
     if bool(cfg.tls_cert) != bool(cfg.tls_key):
         raise UsageError("--tls-client-cert and --tls-client-key go together: give both (or neither)")
     for flag, path in (("--tls-ca", cfg.tls_ca), ("--tls-client-cert", cfg.tls_cert),
@@ -153,6 +153,23 @@ def check(args: argparse.Namespace) -> None:
         if path and not os.access(path, os.R_OK):
             raise UsageError(f"{flag} {path}: no such file or not readable")
     check_env(cfg.env_id, cfg.env_kwargs)
+
+
+def check_address(text: str) -> None:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise UsageError(f"--server {text!r} must be HOST:PORT, e.g. localhost:50051")
+
+
+def address_from_stdin() -> str:
+    """``--server -``: the first line of standard input. A launcher that starts its workers
+    before its server (``rlps train``: their imports overlap its start-up) writes the address
+    there once the server listens; the worker blocks on the read until then."""
+    line = sys.stdin.readline().strip()
+    if not line:
+        raise CommandError("--server -: standard input closed before a server address came")
+    check_address(line)
+    return line
 
 
 def wait_for_server(cfg: WorkerConfig, seconds: float) -> None:
@@ -185,7 +202,11 @@ def wait_for_server(cfg: WorkerConfig, seconds: float) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run one worker until stopped (SIGTERM/SIGINT: leave, exit 0) or --max-rounds."""
+    from rlps.worker.worker import Worker  # torch: once the flags are good, before waiting for an address
+
     cfg = worker_config_from_args(args)
+    if cfg.server == FROM_STDIN:
+        cfg = dataclasses.replace(cfg, server=address_from_stdin())
     if getattr(args, "connect_timeout", 0):
         wait_for_server(cfg, args.connect_timeout)
     return Worker(cfg).run()
@@ -193,8 +214,6 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m rlps.worker``: the same as ``rlps worker`` (errors mapped the same way)."""
-    import sys
-
     from rlps.cli import main as rlps_main
 
     return rlps_main(["worker", *(sys.argv[1:] if argv is None else argv)])

@@ -36,12 +36,8 @@ import numpy as np
 import torch
 from torch import nn
 
-#: Hidden layer widths of the actor and of the critic for each ``--net`` size.
-NET_SIZES: dict[str, tuple[int, ...]] = {
-    "small": (64, 64),
-    "medium": (84,) * 4,
-    "large": (272,) * 6,
-}
+from rlps.worker.config import NET_SIZES
+
 
 
 def _mlp(sizes: list[int], out_gain: float, generator: torch.Generator) -> nn.Sequential:

@@ -55,35 +55,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from rlps.worker.config import PPOConfig
 from rlps.worker.envs import ObsNorm, first_reset
 from rlps.worker.nets import ActorCritic
-
-
-@dataclass
-class PPOConfig:
-    """PPO hyperparameters shared by the distributed worker and ``local.py``.
-
-    ``lr`` is the learning rate of the LOCAL optimizer (FedAvg's local steps and
-    the single-process baseline); with gradient aggregation the server's
-    ``--lr`` applies and the worker never steps an optimizer itself.
-    """
-
-    epochs: int = 10             # K: server rounds (gradient pushes) per rollout
-    minibatches: int = 1         # M: rollout split into M minibatches, one push each
-    min_episodes: int = 2        # rollout rule: at least this many finished episodes ...
-    min_steps: int = 2000        # ... and at least this many env steps
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_coef: float = 0.2
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0
-    max_grad_norm: float = 0.5
-    norm_adv: bool = True
-    reward_scale: float = 1.0    # rewards are multiplied by this for GAE and the value loss only
-    lr: float = 5e-3             # local Adam (FedAvg, local.py); pair with the server's --lr 5e-3 (CartPole)
-    adam_eps: float = 1e-5
-    envs: int = 1                # N environments per worker (1: the paper's single env; >1: a VectorEnv)
-    vector: str = "sync"         # N > 1: sync (this process) or async (a subprocess per env)
 
 
 # --------------------------------------------------------------------------- rollout

@@ -62,6 +62,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from rlps.worker.config import ASYNC_ALGOS, WorkerConfig  # noqa: F401  (re-exported)
 from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_worker_envs, seed_env, spaces
 from rlps.worker.nets import ActorCritic, build_policy, parameter_count
 from rlps.worker.ppo import (
@@ -75,8 +76,6 @@ from rlps.worker.ppo import (
     start_state,
 )
 
-#: Worker algorithms that push once per segment and need a server in async mode.
-ASYNC_ALGOS = ("a3c", "impala")
 RETURN_BUCKETS = (-1000, -300, -100, -30, 0, 30, 100, 200, 300, 500, 1000, 3000, 1e4, 3e4, 1e5, 3e5)
 SECONDS_BUCKETS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1, 3, 10, 30, 100, 300)
 PPO_HELP = {
@@ -86,40 +85,6 @@ PPO_HELP = {
     "explained_variance": "explained variance of the value function (1 - Var[returns - V] / Var[returns])",
     "grad_norm": "global gradient norm before clipping",
 }
-
-
-@dataclass
-class WorkerConfig:
-    """Everything ``rlps worker`` is started with (see cli.py for the flags)."""
-
-    server: str = "localhost:50051"
-    env_id: str = "CartPole-v1"
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    name: str = ""
-    net: str = "small"
-    seed: int | None = None          # None: the server's run seed
-    obs_norm: str = "auto"           # auto (on for MuJoCo) | on | off
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    algo: str = "ppo"                # ppo | a3c | impala (the last two need a server in async mode)
-    n_steps: int = 20                # a3c / impala: env steps per segment, one push each
-    rho_bar: float = 1.0             # impala: V-trace clip of rho_t
-    c_bar: float = 1.0               # impala: V-trace clip of c_i
-    metrics_port: int = 0            # 0: no /metrics; -1: any free port (printed once bound)
-    token: str | None = None
-    tls_ca: str | None = None
-    tls_cert: str | None = None
-    tls_key: str | None = None
-    max_rounds: int = 0              # stop after this many accepted pushes (0: never)
-    torch_threads: int = 1
-    timeout: float = 30.0
-    pull_timeout: float = 600.0
-    push_timeout: float = 600.0
-    quiet: bool = False
-
-    def use_obs_norm(self) -> bool:
-        if self.obs_norm == "auto":
-            return is_mujoco(self.env_id)
-        return self.obs_norm == "on"
 
 
 class WorkerMetrics:
