@@ -43,7 +43,10 @@ system-packages: $(SYSTEM_STAMP)
 train: $(STAMP)
 	$(BIN)/rlps train $(TRAIN_ARGS)
 
+# Lint first (pyflakes and import order on the package, seconds), then the tests.
+LINTED := proto/rlps server cli worker experiments
 test: $(STAMP) $(SYSTEM_STAMP)
+	$(BIN)/ruff check $(LINTED)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 # Subsets of `make test`:

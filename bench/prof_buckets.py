@@ -20,20 +20,20 @@ SERVER = [
     ("idle: event loop in epoll_wait", r"^main\|.*EpollSelector\.select \(selectors\.py:\d+\)(;select_epoll.*|;epoll_wait.*)?$"),
     ("gRPC poller thread (C-core, GIL released)", r"^poller\|"),
     ("fold into float64 sums", r"RoundSums\.fold|core\.py:277\)"),
-    ("push check (finite; the norm below 4 MiB)", r"checked_norm|ParameterServerCore\._validate \("),
+    ("push check (finite; the norm below 4 MiB)", r"checked_norm|validate \(server/intake\.py"),
     ("snapshot / release", r"Model\.release|wire_bytes"),
     ("merge + optimizer step (torch)", r"Model\.step|RoundSums\.merged|core\.py:420\)|optim"),
     ("_my_turn checks", r"_my_turn"),
     ("Signal / Event wakeups", r"signal\.py|asyncio/locks\.py|<lambda> \(server/core\.py"),
     ("round close bookkeeping (record, metrics, reset)", r"ParameterServerCore\._close"),
     ("metrics (prometheus) per call", r"prometheus_client|_count \(|_observe_push|_update_active_gauge"),
-    ("protobuf / spec conversion", r"to_proto|from_proto|_parse_specs|_check_push_specs|_ack \(|run_settings"
+    ("protobuf / spec conversion", r"to_proto|from_proto|parse_specs|PushLayouts\.check|_ack \(|run_settings"
                                    r"|WhichOneof|chunk_data|servicer\.py:14[78]\)"),
     ("chunk codec (decode / encode_chunk)", r"chunk_decoder|encode_chunk"),
     ("asyncio scheduling (wait_for, tasks, call_soon)", r"asyncio/tasks\.py|asyncio/base_events\.py:\d+\);.*"
                                                          r"(create_task|create_future|call_soon|call_later|call_at)"
                                                          r"|BaseEventLoop\.(create_task|create_future|call_soon|call_at|call_later)"),
-    ("receive into staging (copy, split)", r"_receive|split \(|offsets \("),
+    ("receive into staging (copy, split)", r"_receive|receive \(server/intake\.py|split \(|offsets \("),
     ("pull handler (PullWeights)", r"PullWeights|gen_wrapper|ParameterServerCore\.pull"),
     ("push handler logic", r"PushGradient|ParameterServerCore\.push|deco\.<locals>\.wrapper"),
     ("gRPC aio in Cython/C-core (call setup, ops, sendmsg)", r"Handle\._run \(asyncio/events\.py:\d+\)(;(?!.*\.py:).*)?$"),

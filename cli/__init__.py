@@ -45,26 +45,21 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(f"{message} (see {self.prog} --help)")
 
 
-def _unreachable(e: Exception) -> bool:
-    import grpc
-
-    return getattr(e, "code", None) in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
-
-
 def classify(e: BaseException, args: argparse.Namespace | None) -> tuple[int, str] | None:
     """(exit status, message) for the errors `rlps` reports on one line; None: a bug (traceback)."""
     if isinstance(e, UsageError):
         return USAGE, str(e)
     if isinstance(e, CommandError):
         return FAILURE, str(e)
-    client = sys.modules.get("rlps.client")  # imported by whoever raised it; not imported here
-    if client is not None and isinstance(e, client.RlpsClientError):
-        if _unreachable(e):
+    from rlps import errors
+
+    if isinstance(e, errors.RlpsClientError):
+        if isinstance(e, (errors.Unavailable, errors.DeadlineExceeded)):
             where = getattr(args, "server", None) or getattr(e, "target", None)
             at = f" at {where}" if where else ""
-            return FAILURE, (f"cannot reach the server{at} ({e.code.name}: {e.details}); is it running? "
+            return FAILURE, (f"cannot reach the server{at} ({e.status}: {e.details}); is it running? "
                              f"check the address (--server or RLPS_SERVER)")
-        return FAILURE, f"the server refused the call ({e.code.name}: {e.details})"
+        return FAILURE, f"the server refused the call ({e.status}: {e.details})"
     return None
 
 

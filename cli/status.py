@@ -123,7 +123,7 @@ def watch(client, args: argparse.Namespace, console=None) -> int:
                     new = client.status()
                 except RlpsClientError as e:
                     live.update(render(prev, cur, elapsed, title=args.server,
-                                       note=f"server unreachable ({e.code.name}); polling again"))
+                                       note=f"server unreachable ({e.status}); polling again"))
                     continue
                 now = time.monotonic()
                 prev, cur, elapsed, t = cur, new, now - t, now

@@ -38,8 +38,17 @@ from .estimate import estimate
 from .grid import Grid, RunSpec
 from .procs import default_train_cmd, resolve_command
 from .scheduler import Scheduler, default_parallel
-from .store import (EXPERIMENT_FILE, STATUS_FILE, conflicts, exclusive_lock, is_done, pack_finished, read_experiment,
-                    run_from_record, save_experiment)
+from .store import (
+    EXPERIMENT_FILE,
+    STATUS_FILE,
+    conflicts,
+    exclusive_lock,
+    is_done,
+    pack_finished,
+    read_experiment,
+    run_from_record,
+    save_experiment,
+)
 from .views import make_view
 
 

@@ -13,7 +13,6 @@ import json
 import logging
 import os
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
@@ -25,11 +24,11 @@ from rlps.channel import SERVER_OPTIONS
 from rlps.server import checkpoint
 from rlps.server.core import ParameterServerCore, RoundRecord
 from rlps.server.interceptor import ServerInterceptor
-from rlps.server.socket_sessions import SocketSessions
 from rlps.server.metrics import CallMetrics, ServerMetrics
 from rlps.server.model import warm_up
 from rlps.server.servicer import ParameterServerServicer, add_to_server
 from rlps.server.settings import ServerConfig, Settings  # noqa: F401  (Settings: re-exported)
+from rlps.server.socket_sessions import SocketSessions
 from rlps.v1 import parameter_server_pb2 as pb
 
 log = logging.getLogger("rlps.server")

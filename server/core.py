@@ -44,7 +44,6 @@ import asyncio
 import itertools
 import logging
 import math
-import os
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -54,28 +53,32 @@ import numpy as np
 
 from rlps import shm
 from rlps.server import errors
+from rlps.server.intake import InlinePayload, Staging, expect_no_data, norm_in_check, receive, segment_of, validate
+from rlps.server.layout import PushLayouts, check_fits, diff, parse_specs
 from rlps.server.metrics import ServerMetrics
 from rlps.server.model import Model, torch_threads
-from rlps.server.records import (Ack, Joined, RoundRecord, Status, WorkerStatus, WorkerWeight, check_metrics,
-                                 mean_metrics)
+from rlps.server.records import (
+    Ack,
+    Joined,
+    RoundRecord,
+    Status,
+    WorkerStatus,
+    WorkerWeight,
+    check_metrics,
+    mean_metrics,
+)
 from rlps.server.released import Released
 from rlps.server.rules import Robust, Update, make_rule
 from rlps.server.settings import Settings
-from rlps.server.sums import (BufferTooLarge, RoundBuffer, RoundSums, Run, all_finite, as_numeric as _numeric,
-                              checked_norm, clip_scale, plan, push_norm)
+from rlps.server.sums import BufferTooLarge, RoundBuffer, RoundSums, Run, clip_scale, push_norm
+from rlps.tuning import INLINE_BYTES, ONE_THREAD_STEP_BYTES
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import CHUNK_LIMIT, LayoutError, Spec, check_spec, split
+from rlps.wire import Spec, split
 
 log = logging.getLogger("rlps.server")
 
 _KINDS = {"gradient": pb.GRADIENT, "parameters": pb.PARAMETERS}
 _KNOWN_KINDS = frozenset(pb.UpdateKind.values())
-#: Models below this size are folded, merged and stepped on the event loop (each a few ms
-#: at most); larger ones in a thread so that health checks and metrics stay responsive. The
-#: thread hop per push costs more than it frees below about 4 MiB: the paper's large network
-#: (750k, 3 MB), 8 workers, same host: 19.6-21.2 ms per round with a hop per push, 15.0-16.0
-#: inline (bench/bench_round.py, alternated, docs/benchmarks.md).
-_INLINE_STEP_BYTES = 1 << 22
 
 
 @dataclass
@@ -168,13 +171,9 @@ class ParameterServerCore:
         self.members: dict[str, Member] = {}
         self._names: dict[str, Member] = {}
         self.sums: RoundSums | RoundBuffer | None = None
-        self._staging_free: list[bytearray] = []
-        self._staging_used = 0
-        self._staging_limit = 2
-        self._staging_waiters: dict[str, Arrival] = {}
+        self.staging = Staging(self._may_fold)
         self._initial_lock = asyncio.Lock()
-        self._accepted_layouts: dict[tuple, list[Spec]] = {}
-        self._last_layout: tuple[list, list[Spec]] | None = None
+        self._layouts = PushLayouts([])  # the run's layout (none yet: every tensor is unknown)
         self._plans: dict[tuple, list] = {}
         self._release_event = asyncio.Event()
         self._waiters: dict[_Waiter, None] = {}  # waits with an at_release, in arrival order
@@ -206,13 +205,13 @@ class ParameterServerCore:
     # --------------------------------------------------------------- membership
     def join(self, name: str, tensors: Sequence[pb.TensorSpec], shm_probe: pb.ShmRef | None = None,
              shm_token: bytes = b"") -> Joined:
-        specs = self._parse_specs(tensors) if tensors else []
+        specs = parse_specs(tensors) if tensors else []
         if specs:
             if self.model.specs is None:
                 self.set_layout(specs)
             elif sorted(specs, key=lambda s: s.name) != sorted(self.model.specs, key=lambda s: s.name):
                 raise errors.LayoutMismatch(
-                    f"tensor layout differs from the run's: {_diff(specs, self.model.specs)}")
+                    f"tensor layout differs from the run's: {diff(specs, self.model.specs)}")
         member = self._names.get(name) if name else None
         if member is None:
             index = len(self.members)
@@ -285,8 +284,7 @@ class ParameterServerCore:
 
         Every answer is prepared and counted (its metrics) first and then all are written back
         to back: each socket write runs the kernel's network path, after which the next
-        answer's Python and Prometheus code would run with cold caches again (8 answers of a
-        9k round: about 50 us each interleaved)."""
+        answer's Python and Prometheus code would run with cold caches again."""
         released = self.model.released
         sends = []
         for waiter in [w for w in self._waiters if self._released_for(w.min_version)]:
@@ -319,7 +317,7 @@ class ParameterServerCore:
         if isinstance(metrics, str):
             raise errors.InvalidUpdate(metrics, "invalid_metrics")
         if header.data:
-            data = _Inline(header.data, data)
+            data = InlinePayload(header.data, data)
         if header.kind not in _KNOWN_KINDS:
             raise errors.InvalidUpdate(f"unknown update kind {header.kind}: GRADIENT, PARAMETERS or INITIAL",
                                        "wrong_kind")
@@ -331,7 +329,7 @@ class ParameterServerCore:
                 f"{pb.UpdateKind.Name(header.kind)}", "wrong_kind")
         if not self.model.initialized:
             raise errors.StaleVersion("the server holds no weights yet: push INITIAL first", "not_initialized")
-        specs = self._check_push_specs(header.tensors)
+        specs = self._push_specs(header.tensors)
         version = header.version
         if self.asynchronous:
             return await self._push_async(member, header, data, specs, metrics)
@@ -352,7 +350,7 @@ class ParameterServerCore:
             raise errors.StaleVersion(
                 f"stale push: version {version} is closed, the open round is "
                 f"{self.model.version + (1 if self.round.closing else 0)}; pull the latest weights")
-        segment = self._push_segment(member, header, specs) if header.HasField("shm") else None
+        segment = segment_of(member, header, specs) if header.HasField("shm") else None
         arrival = self._arrival(member, header, metrics)
         self.round.arrivals[member.worker_id] = arrival
         member.active = True
@@ -366,7 +364,7 @@ class ParameterServerCore:
         work, buffer = await self._receive_push(arrival, header, data, specs, segment)
         if arrival.folded:  # folded with the pushes before it, in one pass: committed already
             return self._ack(version)
-        if self.model.nbytes < _INLINE_STEP_BYTES:
+        if self.model.nbytes < INLINE_BYTES:
             # Folded on the event loop: nothing in _commit suspends, so no cancel can land
             # midway, and this push waits for the release (released_version) before the close
             # runs: the round's last pusher is answered with the others at the release.
@@ -405,7 +403,7 @@ class ParameterServerCore:
         member.last_version = version
         member.pushes += 1
         arrival.done.set_result(True)
-        self._unstage(arrival, buffer)
+        self.staging.give_back(arrival, buffer)
         self._observe_push(arrival)
 
     def _followers(self, arrival: Arrival) -> list[Arrival]:
@@ -413,7 +411,7 @@ class ParameterServerCore:
         they can fold with it in one pass (`_fold_together`): small models (folded on the
         event loop, so nothing can happen to them meanwhile), sums (not a buffered rule),
         no clipping, the same plan. In worker-index order, as the turns would go."""
-        if (self.model.nbytes >= _INLINE_STEP_BYTES or self.clip_norm is not None
+        if (self.model.nbytes >= INLINE_BYTES or self.clip_norm is not None
                 or not isinstance(self.sums, RoundSums) or arrival.ready is None):
             return []
         runs, out = self._runs(arrival.ready[0]), []
@@ -442,7 +440,7 @@ class ParameterServerCore:
             specs, payload, in_shm, _ = a.ready
             if in_shm:
                 try:
-                    _set_norm(a, self._validate(specs, payload, self._runs(specs)))
+                    _set_norm(a, validate(specs, payload, self._runs(specs)))
                 except errors.Refused:
                     if a is leader:
                         raise
@@ -467,7 +465,7 @@ class ParameterServerCore:
         if member.last_version == version:
             return replace(member.last_ack, duplicate=True) if member.last_ack else self._ack(version, True)
         self._check_staleness(version, self.released)
-        segment = self._push_segment(member, header, specs) if header.HasField("shm") else None
+        segment = segment_of(member, header, specs) if header.HasField("shm") else None
         arrival = self._arrival(member, header, metrics)
         arrival.turn.set()  # no barrier order: the apply lock serialises
         self._pending[member.worker_id] = arrival
@@ -493,13 +491,13 @@ class ParameterServerCore:
         buffer = None
         try:
             if segment is not None:
-                await self._expect_no_data(data)
+                await expect_no_data(data)
                 arrival.ready = (specs, segment, True, None)
                 await self._wait(arrival.turn)
                 work = (self._validate_and_fold, specs, segment, arrival)
             else:
-                buffer = None if isinstance(data, _Inline) else await self._stage(arrival)
-                payload = await self._receive(specs, data, header.total_bytes, buffer)
+                buffer = None if isinstance(data, InlinePayload) else await self.staging.take(arrival)
+                payload = await receive(specs, data, header.total_bytes, buffer)
                 _set_norm(arrival, await self._checked(specs, payload, self._runs(specs)))
                 arrival.ready = (specs, payload, False, buffer)
                 await self._wait(arrival.turn)
@@ -541,7 +539,7 @@ class ParameterServerCore:
             arrival.lag = member.last_push_at - self.round.first_push
             member.last_version = version
             member.pushes += 1
-            self._unstage(arrival, buffer)
+            self.staging.give_back(arrival, buffer)
             self._observe_push(arrival)
             self.metrics.push_staleness.observe(arrival.staleness)
             self._window.append(arrival.score)
@@ -567,7 +565,7 @@ class ParameterServerCore:
             del self._pending[arrival.member.worker_id]
         arrival.done.set_result(False)
         self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
-        self._unstage(arrival, buffer)
+        self.staging.give_back(arrival, buffer)
         self._wake_turns()
         self._close_soon()
 
@@ -578,19 +576,19 @@ class ParameterServerCore:
             return self._ack(self.model.version, duplicate=True)
         # Without a layout yet (no Join named tensors) this proposal's specs become it,
         # but only once the proposal itself is complete and valid.
-        specs = (self._check_push_specs(header.tensors) if self.model.specs is not None
-                 else self._parse_specs(header.tensors))
+        specs = (self._push_specs(header.tensors) if self.model.specs is not None
+                 else parse_specs(header.tensors))
         async with self._initial_lock:
             if self.model.initialized:  # another proposal won while we waited
                 return self._ack(self.model.version, duplicate=True)
             if header.HasField("shm"):
-                payload = self._push_segment(self._member(header.worker_id), header, specs)
-                await self._expect_no_data(data)
-                self._validate(specs, payload)
+                payload = segment_of(self._member(header.worker_id), header, specs)
+                await expect_no_data(data)
+                validate(specs, payload)
                 self._count_shm_push(specs)
             else:
                 buffer = bytearray(sum(s.nbytes for s in specs))
-                payload = await self._receive(specs, data, header.total_bytes, buffer)
+                payload = await receive(specs, data, header.total_bytes, buffer)
                 await self._checked(specs, payload)
             if self.model.specs is None:
                 self.set_layout(specs)
@@ -605,70 +603,15 @@ class ParameterServerCore:
         return Ack(round=version, next_version=version + 1, duplicate=duplicate)
 
     # ------------------------------------------------------------- data path
-    async def _receive(self, specs: list[Spec], data: AsyncIterator[bytes], declared: int,
-                       buffer: bytearray | None) -> memoryview:
-        """Stream a payload into a staging buffer (its length checked); nothing is folded yet.
-        A payload that came inside its header (`_Inline`) is checked where it is: no buffer."""
-        total = sum(s.nbytes for s in specs)
-        if declared and declared != total:
-            raise errors.InvalidUpdate(
-                f"total_bytes {declared} does not match the tensors' shapes ({total} bytes)", "wrong_length")
-        if isinstance(data, _Inline):
-            payload = data.payload
-            _check_chunk(len(payload), 0, total)
-            await data.no_chunks()
-            _check_whole(len(payload), total, declared)
-            return payload
-        view = memoryview(buffer)
-        pos = 0
-        # A socket session reads each large chunk straight into the buffer (no copy here);
-        # whatever arrives after we stop (a refusal, a cancel) goes to memory of its own.
-        land = getattr(data, "land", None)
-        chunks = data.__aiter__()
-        try:
-            while True:
-                if land is not None:
-                    land(view[pos:total])
-                try:
-                    chunk = await chunks.__anext__()
-                except StopAsyncIteration:
-                    break
-                n = len(chunk)
-                _check_chunk(n, pos, total)
-                if not (land is not None and _lands_at(chunk, view, pos)):
-                    view[pos:pos + n] = chunk
-                pos += n
-        finally:
-            if land is not None:
-                land(None)
-        _check_whole(pos, total, declared)
-        return view[:total]
-
     async def _checked(self, specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float | None:
         """Validate a streamed payload (`_validate`) and count its bytes."""
-        norm = await self._offload(self._validate, specs, payload, runs)
+        norm = await self._offload(validate, specs, payload, runs)
         self.metrics.push_bytes.inc(len(payload))
         return norm
 
-    @staticmethod
-    def _validate(specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float | None:
-        """Every value finite, checked run by run on the native dtype (tensor by tensor only
-        to name the culprit). `runs`: the fold's plan; then a small push's L2 norm (of its
-        PARAMETER values) is measured in the same pass and returned (None: the fold measures
-        it, see `_norm_in_check`). Without (an INITIAL push) nothing is measured."""
-        if runs is not None and _norm_in_check(memoryview(payload).nbytes):
-            norm = checked_norm(payload, runs)
-            if norm is not None:
-                return norm
-        elif all(all_finite(r.values(payload)) for r in (runs if runs is not None else plan(specs))):
-            return None
-        values = split(specs, payload)
-        bad = next(s for s in specs if not all_finite(_numeric(values[s.name], s)))
-        raise errors.InvalidUpdate(f"tensor {bad.name!r} has non-finite values", "non_finite")
-
     def _runs(self, specs: list[Spec]) -> list[Run]:
-        """The fold's plan of a push with these specs (cached: specs lists are kept in
-        _accepted_layouts or built anew)."""
+        """The fold's plan of a push with these specs (cached: specs lists are kept by
+        PushLayouts or built anew)."""
         runs = self._plans.get(id(specs))
         if runs is None or runs[0] is not specs:
             runs = self._plans[id(specs)] = (specs, self.sums.plan(specs))
@@ -685,7 +628,7 @@ class ParameterServerCore:
             arrival.norm = push_norm(payload, runs)
             scale = clip_scale(arrival.norm, self.clip_norm)
             arrival.clipped = scale is not None
-        measure = scale is None and self.clip_norm is None and not _norm_in_check(memoryview(payload).nbytes)
+        measure = scale is None and self.clip_norm is None and not norm_in_check(memoryview(payload).nbytes)
         try:
             out = self.sums.fold_payload(payload, runs, arrival.score, scale, measure=measure)
         except BufferTooLarge as e:  # more pushes than the buffer may hold: refuse this one
@@ -696,7 +639,7 @@ class ParameterServerCore:
             arrival.norm = out
 
     def _validate_and_fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
-        _set_norm(arrival, self._validate(specs, payload, self._runs(specs)))
+        _set_norm(arrival, validate(specs, payload, self._runs(specs)))
         self._fold(specs, payload, arrival)
         self._count_shm_push(specs)
 
@@ -707,69 +650,9 @@ class ParameterServerCore:
 
     async def _offload(self, fn, *args):
         """Run numeric work inline for small models (a thread hop costs more), else in a thread."""
-        if self.model.nbytes < _INLINE_STEP_BYTES:
+        if self.model.nbytes < INLINE_BYTES:
             return fn(*args)
         return await asyncio.to_thread(fn, *args)
-
-    async def _expect_no_data(self, data: AsyncIterator[bytes]) -> None:
-        async for _ in data:
-            raise errors.InvalidUpdate("a push that names a shared-memory segment carries no data chunks",
-                                       "invalid")
-
-    def _push_segment(self, member: Member, header: pb.PushHeader, specs: list[Spec]) -> memoryview:
-        """The bytes of a same-host push, read in place from the worker's segment."""
-        ref = header.shm
-        total = sum(s.nbytes for s in specs)
-        if not member.shm:
-            raise errors.InvalidUpdate("this worker's Join did not negotiate shared memory", "shm_not_negotiated")
-        if ref.length != total or (header.total_bytes and header.total_bytes != total):
-            raise errors.InvalidUpdate(
-                f"shared-memory push of {ref.length} bytes; the tensors' shapes need {total}", "wrong_length")
-        try:
-            return member.segments.get(ref.name).view(ref.offset, ref.length)
-        except shm.ShmError as e:
-            raise errors.StaleVersion(f"shared-memory segment unusable: {e}", "shm_unavailable") from None
-
-    # ------------------------------------------------------------- staging
-    async def _stage(self, arrival: Arrival) -> bytearray:
-        """A staging buffer for one streamed push. At most `_staging_limit` exist; the
-        last free one is kept for the push whose turn it is, so the round cannot
-        deadlock with every buffer held by pushes that must wait for it."""
-        if self._may_stage(arrival):
-            self._staging_used += 1
-        else:
-            arrival.stage = asyncio.get_running_loop().create_future()
-            self._staging_waiters[arrival.member.worker_id] = arrival
-            try:
-                await arrival.stage  # _grant_staging counts the buffer for us
-            except BaseException:
-                if arrival.stage.done() and not arrival.stage.cancelled():  # granted, then cut off
-                    self._staging_used -= 1
-                    self._grant_staging()
-                raise
-            finally:
-                self._staging_waiters.pop(arrival.member.worker_id, None)
-        arrival.staged = True
-        return self._staging_free.pop() if self._staging_free else bytearray(self.model.nbytes)
-
-    def _may_stage(self, arrival: Arrival) -> bool:
-        free = self._staging_limit - self._staging_used
-        return free >= 2 or (free >= 1 and self._may_fold(arrival))
-
-    def _unstage(self, arrival: Arrival, buffer: bytearray | None) -> None:
-        if not arrival.staged:
-            return
-        arrival.staged = False
-        self._staging_used -= 1
-        if buffer is not None and len(buffer) == self.model.nbytes:
-            self._staging_free.append(buffer)
-        self._grant_staging()
-
-    def _grant_staging(self) -> None:
-        for a in sorted(self._staging_waiters.values(), key=lambda a: a.member.index):
-            if a.stage is not None and not a.stage.done() and self._may_stage(a):
-                self._staging_used += 1
-                a.stage.set_result(None)
 
     # ------------------------------------------------------------------- barrier
     @staticmethod
@@ -803,8 +686,8 @@ class ParameterServerCore:
         for a in self.round.arrivals.values():
             if not a.folded and not a.turn.is_set() and (b is None or a.member.index <= b):
                 a.turn.set()
-        if self._staging_waiters:
-            self._grant_staging()
+        if self.staging.waiting:
+            self.staging.grant()
 
     def _need(self) -> int:
         # Until `barrier_size` workers have joined, a round waits for that many
@@ -925,7 +808,7 @@ class ParameterServerCore:
             # Every push was finite; their norms bound the merge, which then needs no check of its own.
             finite = self.sums.merge_bound(alpha, beta, [a.score for a in arrivals],
                                            [a.norm for a in arrivals]) < self.model.update_limit
-        with torch_threads(1 if self.model.nbytes < _INLINE_STEP_BYTES else None):
+        with torch_threads(1 if self.model.nbytes < ONE_THREAD_STEP_BYTES else None):
             self.model.step(self.sums.statistics(), self.kind, update, finite)
         self.model.release()
         if self.after_step is None:
@@ -979,7 +862,7 @@ class ParameterServerCore:
     def set_layout(self, specs: list[Spec]) -> None:
         """The run's tensors. A buffered rule first checks that the barrier's k updates fit in
         --max-buffer-bytes (refused with reason buffer_too_large; nothing is changed then)."""
-        _check_fits(specs)
+        check_fits(specs)
         try:  # nothing is changed when the sums or the buffer cannot be had
             if self.rule.buffered:
                 sums = RoundBuffer(specs, self.settings.barrier_size, self.settings.max_buffer_bytes,
@@ -992,64 +875,14 @@ class ParameterServerCore:
             raise errors.InvalidUpdate("the layout's round sums do not fit in this server's memory",
                                        "layout_too_large") from None
         self.model.set_layout(specs)
-        self._accepted_layouts = {}
-        self._last_layout = None
+        self._layouts = PushLayouts(specs)
         self._plans: dict[tuple, list] = {}
         self.sums = sums
-        nbytes = sum(s.nbytes for s in specs)
-        self._staging_free = []
-        self._staging_limit = max(2, self.settings.staging_bytes // max(nbytes, 1))
+        self.staging.resize(sum(s.nbytes for s in specs), self.settings.staging_bytes)
 
-    def _parse_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
-        specs = [Spec.from_proto(t) for t in tensors]
-        try:
-            for s in specs:
-                check_spec(s)
-        except LayoutError as e:
-            raise errors.InvalidUpdate(str(e), "invalid_spec") from None
-        names = [s.name for s in specs]
-        if len(set(names)) != len(names):
-            dup = sorted({n for n in names if names.count(n) > 1})
-            raise errors.InvalidUpdate(f"duplicate tensor names: {', '.join(dup)}", "duplicate_tensor")
-        return specs
-
-    def _check_push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
-        """The push's specs (in its order), each equal to the run's (a layout seen before
-        is looked up: every push of a run names the same tensors)."""
-        last = self._last_layout
-        if last is not None and len(last[0]) == len(tensors) and all(a == b for a, b in zip(last[0], tensors)):
-            return last[1]  # the same specs as the previous push (compared in C, field by field)
-        key = tuple((t.name, t.dtype, tuple(t.shape), t.role) for t in tensors)
-        specs = self._accepted_layouts.get(key)
-        if specs is None:
-            specs = self._check_new_push_specs(tensors)
-            if len(self._accepted_layouts) < 16:
-                self._accepted_layouts[key] = specs
-        self._last_layout = ([pb.TensorSpec(name=t.name, dtype=t.dtype, shape=t.shape, role=t.role)
-                              for t in tensors], specs)
-        return specs
-
-    def _check_new_push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
-        specs = self._parse_specs(tensors)
-        layout = {s.name: s for s in self.model.specs or ()}
-        got = {s.name for s in specs}
-        unknown = sorted(got - layout.keys())
-        if unknown:
-            raise errors.InvalidUpdate(f"unknown tensor(s): {', '.join(unknown)}", "unknown_tensor")
-        missing = sorted(layout.keys() - got)
-        if missing:
-            raise errors.InvalidUpdate(f"missing tensor(s): {', '.join(missing)}", "missing_tensor")
-        for s in specs:
-            want = layout[s.name]
-            if s.dtype != want.dtype:
-                raise errors.InvalidUpdate(
-                    f"tensor {s.name!r}: dtype {s.dtype_name}, the run's is {want.dtype_name}", "wrong_dtype")
-            if s.shape != want.shape:
-                raise errors.InvalidUpdate(
-                    f"tensor {s.name!r}: shape {list(s.shape)}, the run's is {list(want.shape)}", "wrong_shape")
-            if s.role != want.role:
-                raise errors.InvalidUpdate(f"tensor {s.name!r}: role differs from the run's", "wrong_role")
-        return specs
+    def _push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
+        """The push's specs (in its order), each equal to the run's."""
+        return self._layouts.check(tensors)
 
     def uses_shm(self, worker_id: str) -> bool:
         """Whether this worker negotiated the same-host shared-memory path."""
@@ -1106,42 +939,14 @@ class ParameterServerCore:
             await asyncio.gather(*list(self._background), return_exceptions=True)
 
 
-#: A layout of nbytes holds about this many copies of the model: weights, float64 S0 and S1
-#: (2 x each), two released slots and at least two staging buffers.
-_COPIES_PER_MODEL = 9
-
-
 def _mean(values: list[float]) -> float:
     """The exactly rounded mean (math.fsum; a tenth of np.mean's cost on a round's few values)."""
     return math.fsum(values) / len(values)
 
 
-def _norm_in_check(nbytes: int) -> bool:
-    """Whether a push's norm is measured by its check (`checked_norm`, one sum of squares that
-    also validates it) or by its fold (squares of each block while it is in the cache, after a
-    plain-sum check). The first is faster for small pushes, whose bytes come cold from the
-    worker's core (3 MB: 1.9 against 3.0 ms for 8 pushes); from the models folded in threads
-    on, the plain sum's check on both cores is faster (400 MB: 15-24 against 27-32 ms)."""
-    return nbytes < _INLINE_STEP_BYTES
-
-
 def _set_norm(arrival: Arrival, norm: float | None) -> None:
     if norm is not None:
         arrival.norm = norm
-
-
-def _check_fits(specs: list[Spec]) -> None:
-    """Refuse a layout this machine cannot hold, before anything is allocated (a Join may
-    name any shape; allocating first would fail late or page the host to death)."""
-    nbytes = sum(s.nbytes for s in specs)
-    try:
-        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError):
-        return
-    if nbytes * _COPIES_PER_MODEL > physical:
-        raise errors.InvalidUpdate(
-            f"a model of {nbytes} bytes needs about {_COPIES_PER_MODEL}x that in the server; this machine has "
-            f"{physical} bytes of memory", "layout_too_large")
 
 
 def _retrieved(task: asyncio.Future) -> None:
@@ -1158,56 +963,3 @@ def _after_release(job: Callable[[], None], version: int) -> None:
     except Exception:
         log.exception("version %d: the update was applied and released, but writing its checkpoint failed; "
                       "training goes on and the latest checkpoint on disk is older", version)
-
-
-class _Inline:
-    """The data of a push that carries its bytes in the header (PushHeader.data). A push
-    checks and folds them where they are (no staging buffer, no copy: they are in memory
-    already); an INITIAL push iterates them like a stream."""
-
-    def __init__(self, payload: bytes, rest: AsyncIterator[bytes]):
-        self.payload, self._rest = memoryview(payload), rest
-
-    async def no_chunks(self) -> None:
-        async for _ in self._rest:
-            raise errors.InvalidUpdate("a push with data in its header carries no data chunks", "invalid")
-
-    async def __aiter__(self) -> AsyncIterator[memoryview]:
-        yield self.payload
-        await self.no_chunks()
-
-
-def _check_chunk(n: int, pos: int, total: int) -> None:
-    """A chunk of n bytes at `pos` of a payload of `total`: within the chunk limit and the payload."""
-    if n > CHUNK_LIMIT:
-        raise errors.InvalidUpdate(f"chunk of {n} bytes exceeds the {CHUNK_LIMIT}-byte limit", "chunk_too_large")
-    if pos + n > total:
-        raise errors.InvalidUpdate(f"payload longer than its tensors: more than {total} bytes for the shapes given",
-                                   "wrong_length")
-
-
-def _check_whole(got: int, total: int, declared: int) -> None:
-    """The payload's end: `got` bytes of `total` (a stream cut short with a declared length is cut off)."""
-    if got != total:
-        if declared:
-            raise errors.StreamCut(f"stream cut off mid-push after {got} of {total} bytes; nothing was counted")
-        raise errors.InvalidUpdate(f"stream ended after {got} of {total} bytes", "wrong_length")
-
-
-def _lands_at(chunk: memoryview, view: memoryview, pos: int) -> bool:
-    """`chunk` is the bytes of `view` at `pos` already (read there by a socket session)."""
-    return (isinstance(chunk, memoryview) and chunk.obj is view.obj
-            and np.frombuffer(chunk, np.uint8).ctypes.data == np.frombuffer(view, np.uint8).ctypes.data + pos)
-
-
-def _diff(got: list[Spec], want: list[Spec]) -> str:
-    g, w = {s.name: s for s in got}, {s.name: s for s in want}
-    parts = []
-    if g.keys() - w.keys():
-        parts.append("unknown " + ", ".join(sorted(g.keys() - w.keys())))
-    if w.keys() - g.keys():
-        parts.append("missing " + ", ".join(sorted(w.keys() - g.keys())))
-    for n in sorted(g.keys() & w.keys()):
-        if g[n] != w[n]:
-            parts.append(f"{n}: {g[n].dtype_name}{list(g[n].shape)} vs {w[n].dtype_name}{list(w[n].shape)}")
-    return "; ".join(parts) or "order"

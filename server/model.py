@@ -22,7 +22,6 @@ from rlps.server.sums import all_finite
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
-
 _TORCH_DTYPES = {pb.FLOAT32: torch.float32, pb.FLOAT64: torch.float64,
                  pb.FLOAT16: torch.float16, pb.BFLOAT16: torch.bfloat16}
 
@@ -60,9 +59,8 @@ class Model:
         self.update_buffers: dict[str, np.ndarray] = {}
         #: What step() and release() reuse every round: the update buffers as torch tensors
         #: (the same memory) and the tensors' wire bytes (the optimizer updates them in place).
-        #: On this machine each torch or NumPy call of a round's close runs with cold caches,
-        #: ~10x its cost in a loop (a 9k Adam round's step 0.5 ms against 0.05), so the
-        #: close makes as few as it can.
+        #: Each torch or NumPy call of a round's close runs with cold caches, many times its
+        #: cost in a loop, so the close makes as few as it can.
         self._update_tensors: dict[str, torch.Tensor] = {}
         self._wire: list[memoryview] = []
         #: Half the largest finite value of the PARAMETER tensors' narrowest dtype: a merged
@@ -102,9 +100,9 @@ class Model:
         if self.optimizer_name == "adam":
             # eps 1e-5: the setting of the PPO implementations followed here (CleanRL,
             # openai/baselines); Adam's default 1e-8 is less stable with PPO's gradients.
-            # fused: torch's one-kernel CPU Adam, measured 3.5x faster than the default per-tensor
-            # loop on the small network (0.09 vs 0.33 ms) and 5x on 10M parameters (14 vs 73 ms);
-            # deterministic like the default (each element on its own), and for every float dtype.
+            # fused: torch's one-kernel CPU Adam, several times faster than the default per-tensor
+            # loop from the small network to 10M parameters (bench/bench_server.py); deterministic
+            # like the default (each element on its own), and for every float dtype.
             self.optimizer = torch.optim.Adam(params, lr=self.lr, eps=1e-5, fused=True)
         else:
             self.optimizer = torch.optim.SGD(params, lr=self.lr)
@@ -163,11 +161,9 @@ def optimizer_step(optimizer: torch.optim.Optimizer, grads: Sequence[torch.Tenso
     _fused_adam does), plain SGD adds -lr * grad in place (as its single-tensor loop does
     on the CPU); other Adam and SGD settings go through torch's functional optimizers. What
     is skipped is the Python around the kernels (profiler hooks, the grad-mode switch, the
-    lists rebuilt from .grad, the grouping by dtype): on the paper's 9k network the step
-    runs once per round with cold caches, where a fused Adam step cost 233 us through
-    torch's functional adam and 100 us this way (a 2 ms busy wait before each, to mimic a
-    round; in a loop 29 and 21 us; bench-free numbers from a throwaway script). The first
-    step (lazy state), amsgrad, momentum and anything else take optimizer.step()."""
+    lists rebuilt from .grad, the grouping by dtype), which on a small network's round, run
+    once with cold caches, costs more than the kernel. The first step (lazy state), amsgrad,
+    momentum and anything else take optimizer.step()."""
     (group,) = optimizer.param_groups
     params = group["params"]
     if type(optimizer) is torch.optim.Adam and not group["amsgrad"]:
@@ -220,7 +216,7 @@ def _one_cpu_dtype(params: Sequence[torch.Tensor]) -> bool:
 def torch_threads(n: int | None) -> Iterator[None]:
     """torch's intra-op threads set to n for the block (None: unchanged). A small model's step
     on one thread: with the other core busy (the workers), torch's two-thread team waits for
-    it, an SGD step of 750k parameters 3.7 ms against 0.79 on one thread (idle: 0.45 / 0.53)."""
+    it (rlps.tuning.ONE_THREAD_STEP_BYTES)."""
     if n is None or n == torch.get_num_threads():
         yield
         return

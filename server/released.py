@@ -3,8 +3,7 @@
 A release copies the live tensors once into a slot; every pull of that version
 then streams slices of the same buffer (or, on the same host, the worker copies
 it straight out of shared memory). Slots are reused instead of allocated per
-version, because a fresh buffer costs a page fault per 4 KiB (a 400 MB model
-paid ~0.2 s for it). A slot is reused only when no streaming pull holds it;
+version, because a fresh buffer costs a page fault per 4 KiB. A slot is reused only when no streaming pull holds it;
 shared-memory readers hold nothing and are protected by the slot's seqlock.
 """
 

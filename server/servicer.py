@@ -22,10 +22,10 @@ from rlps.server.core import ParameterServerCore
 from rlps.server.metrics import CallMetrics
 from rlps.server.records import Ack, Joined, Status
 from rlps.server.released import Released
+from rlps.tuning import PULL_STREAMS
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
 from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, Encoded, chunk_data, chunk_decoder, encode_chunk
-
 
 
 class DirectWriter(Protocol):
@@ -66,8 +66,6 @@ class PushData:
 
 
 SERVICE_PREFIX = "/rlps.v1.ParameterServer/"
-#: Pulls that stream data at the same time; the others wait after their header.
-PULL_STREAMS = 4
 
 #: The status code of each refusal of the core.
 STATUS: dict[type[errors.Refused], grpc.StatusCode] = {

@@ -46,7 +46,7 @@ class Settings:
     #: or 300 of the 750k "large" network, yet an OOM-safe bound on a small server host.
     max_buffer_bytes: int = 1 << 30
     #: "auto": the unscored rules (sum, avg) add float32 parameters in float32, as an
-    #: all-reduce does (3x faster folds at 10M parameters); "float64": every sum in float64.
+    #: all-reduce does (faster folds: 12 bytes moved per element, not 20); "float64": every sum in float64.
     #: The scored rules always sum in float64 (sums.RoundSums).
     sum_dtype: str = "auto"
     #: async mode: refuse a push computed on a version more than this behind the latest

@@ -1,8 +1,8 @@
 """The Session protocol on plain sockets: workers skip gRPC on a round's path.
 
 Why: gRPC's Python stack costs about ten times the CPU and latency of a framed
-socket per small message pair (bench/bench_control.py), and it tops out at
-0.45-0.70 GB/s of payload where loopback TCP moves 1.5-2.8 (docs/benchmarks.md).
+socket per small message pair (bench/bench_control.py), and it moves payload at a
+fraction of what loopback TCP does (bench/bench_server.py; docs/benchmarks.md).
 The messages are the Session stream's own (rlps.wire's codec) and
 `ParameterServerServicer.Session` answers them, so the transports cannot drift
 apart: only the framing, the token and the end of a connection live here.
@@ -40,21 +40,19 @@ import grpc
 import numpy as np
 
 from rlps import shm
-from rlps.channel import MAX_MESSAGE_BYTES, READ_BUFFER_BYTES, tune_session_socket
+from rlps.channel import MAX_MESSAGE_BYTES, tune_session_socket
 from rlps.server import errors
 from rlps.server.interceptor import check_token
 from rlps.server.metrics import CallMetrics
 from rlps.server.servicer import ParameterServerServicer, session_decoder, session_error, status_of
 from rlps.session import FRAME, data_prefix, frame
+from rlps.tuning import SCRATCH_BYTES, SERVER_READ_AHEAD
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Encoded, data_length, encode_chunk
 
 log = logging.getLogger(__name__)
 
-#: Bytes read ahead of what the session asked for (then the socket's reading pauses).
-READ_AHEAD = READ_BUFFER_BYTES
-#: Frames up to about this size are parsed out of one shared read buffer; larger ones get their own.
-SCRATCH_BYTES = 64 * 1024
+READ_AHEAD = SERVER_READ_AHEAD
 
 
 class Landed:

@@ -11,7 +11,7 @@ otherwise cancel catastrophically in alpha * S1 - alpha * r_min * S0. The scored
 rules sum in float64 whatever the tensors' dtype. The unscored ones (sum, avg: every
 weight is the same) add float32 parameters in float32 (`exact=False`, the server's
 `--sum-dtype auto`), as an all-reduce does: a fold then moves 12 bytes per element
-instead of 20, about 3x faster at 10M parameters, and the sum is still bit-for-bit
+instead of 20 (bench/bench_server.py measures the fold), and the sum is still bit-for-bit
 the same for the same pushes in the same order. `--sum-dtype float64` keeps float64.
 
 STATISTIC tensors are summed without weights: their increments add up.
@@ -34,11 +34,9 @@ from typing import Callable, Mapping, Sequence, TypeVar
 import numpy as np
 
 from rlps.parallel import PARALLEL_MIN, parallel
+from rlps.tuning import BLOCK
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
-
-#: Elements per block of a blocked loop: a float64 block stays in the L2 cache.
-BLOCK = 1 << 16
 
 T = TypeVar("T")
 
@@ -63,12 +61,11 @@ def all_finite(a: np.ndarray) -> bool:
     if flat.size == 0 or flat.dtype.kind != "f":
         return True
     acc = np.float32 if flat.dtype.itemsize < 4 else None  # float16 sums overflow at 65504
-    # float32/64 below the size split across cores: the sum of squares (vecdot, ~1.5x the speed
-    # of a pairwise sum on data not in the cache; squares overflow sooner, which only sends more
-    # arrays to the blocks). Larger arrays: the plain sum on every core, faster there (400 MB:
-    # 15-24 against 27-32 ms).
+    # float32/64 below the size split across cores: the sum of squares (vecdot, faster than a
+    # pairwise sum on data not in the cache; squares overflow sooner, which only sends more
+    # arrays to the blocks). Larger arrays: the plain sum on every core, faster there.
     squares = acc is None and flat.size < PARALLEL_MIN
-    if squares:  # one range: no split to arrange (a 9k array: 3 us against 10)
+    if squares:  # one range: no split to arrange
         return _finite_range(flat, acc, squares, 0, flat.size)
     return all(parallel(flat.size, functools.partial(_finite_range, flat, acc, squares)))
 
@@ -110,7 +107,7 @@ def _sum_sq(v: np.ndarray, t: np.ndarray) -> float:
     float32 and float64 chunks are reduced in their own precision with vecdot (no float64
     temporary: relative error ~1e-7 for float32, far below what a norm is read for; NumPy's
     own loop on one thread, unlike np.dot's BLAS, whose threads would make the bits depend
-    on the core count, and about 1.5x faster than einsum on data not in the cache); a chunk
+    on the core count, and faster than einsum on data not in the cache); a chunk
     whose squares overflow that (a liar's 1e30) and narrower dtypes go through exact float64
     squares. --clip-norm, whose bound changes the weights, measures with push_norm instead."""
     if v.dtype.itemsize >= 4:
@@ -259,7 +256,7 @@ class RoundSums:
             sizes[lane] += sp.numel
             total += sp.numel
         # Filled now, not np.zeros: zeros are mapped lazily and the first fold would pay a
-        # page fault per 4 KiB (0.1-0.3 s for a 40 MB model, measured) inside a round.
+        # page fault per 4 KiB inside a round.
         self.s0 = np.full(sizes[0], 0.0)
         self.s0_narrow = np.full(sizes[1], 0.0, np.float32)
         # S1 over the whole layout (its STATISTIC part stays unused): one flat array like S0

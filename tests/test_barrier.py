@@ -216,9 +216,9 @@ def test_pull_waits_within_its_deadline(make_server):
     s = make_server(workers=2, aggregator="sum")
     init = model()
     cs = clients(s, 2, init)
-    from rlps.client import RlpsClientError
+    from rlps.errors import DeadlineExceeded
 
-    with pytest.raises(RlpsClientError, match="DEADLINE_EXCEEDED"):
+    with pytest.raises(DeadlineExceeded, match="DEADLINE_EXCEEDED"):  # a worker catches it without grpc
         cs[0].pull(1, timeout=0.3)
     got = {}
     t = threading.Thread(target=lambda: got.setdefault("w", cs[0].pull(1, timeout=10)))

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from rlps.server import errors
-from rlps.server.core import _INLINE_STEP_BYTES, ParameterServerCore, Settings
+from rlps.server.core import ParameterServerCore, Settings
+from rlps.tuning import INLINE_BYTES
 from rlps.v1 import parameter_server_pb2 as pb
 from conftest import chunks, header, spec_protos
 
@@ -159,8 +160,8 @@ def test_push_cancelled_during_a_threaded_fold_is_counted_once():
     import threading
 
     async def main():
-        n = 1_200_000  # 4.8 MB, above core._INLINE_STEP_BYTES: numeric work runs in threads
-        assert n * 4 >= _INLINE_STEP_BYTES
+        n = 1_200_000  # 4.8 MB, above rlps.tuning.INLINE_BYTES: numeric work runs in threads
+        assert n * 4 >= INLINE_BYTES
         init = {"a": np.zeros(n, np.float32)}
         core = await started(Settings(barrier_size=2, aggregator="sum", optimizer="sgd", lr=1.0), 2, init)
         g = {"a": np.ones(n, np.float32)}

@@ -243,3 +243,13 @@ def test_server_runs_rounds_without_the_extras(tmp_path):
     assert "Traceback" not in out, out
     tried = re.findall(r"blocked names looked up: (.*)", out)
     print(f"names of the extras the server looked up (and did without): {tried or 'none'}")
+
+
+def test_no_worker_module_imports_grpc():
+    """A worker handles the client's errors by their classes (rlps.errors): gRPC stays a
+    detail of the client."""
+    worker = Path(__file__).resolve().parents[1] / "worker"
+    found = [f"{p.name}:{i}" for p in sorted(worker.glob("*.py"))
+             for i, line in enumerate(p.read_text().splitlines(), 1)
+             if line.strip().startswith(("import grpc", "from grpc"))]
+    assert sorted(worker.glob("*.py")) and not found, found

@@ -20,6 +20,7 @@ import pytest
 
 from rlps import ParameterServerClient, shm
 from rlps.client import RlpsClientError, StalePushError
+from rlps.errors import DeadlineExceeded
 from rlps.session import LocalSession, Session, TcpSession
 from rlps.server.app import ParameterServer, ServerConfig
 from rlps.server.core import Settings
@@ -152,7 +153,7 @@ def test_exchange_waits_within_its_deadline_and_the_client_recovers(make_server)
     cs = clients(s, 2, init)
     g = {k: np.ones_like(v) for k, v in init.items()}
     t0 = time.monotonic()
-    with pytest.raises(RlpsClientError, match="DEADLINE_EXCEEDED"):
+    with pytest.raises(DeadlineExceeded, match="DEADLINE_EXCEEDED"):
         cs[0].exchange(0, g, loss=1.0, timeout=0.5)
     assert time.monotonic() - t0 < 5
     done = {}
@@ -347,7 +348,7 @@ def test_many_concurrent_pushes_share_a_few_staging_buffers(make_server):
     gs = [{"t0": rng.standard_normal((100, 50)).astype(np.float32)} for _ in range(12)]
     for order in (list(range(12)), list(rng.permutation(12))):
         s = make_server(workers=12, aggregator="l-weighted", optimizer="adam", staging_bytes=1)
-        assert s.call(lambda: s.core._staging_limit) == 2
+        assert s.call(lambda: s.core.staging.limit) == 2
         cs = clients(s, 12, init, shm=False)
         with ThreadPoolExecutor(12) as ex:
             futs = [ex.submit(cs[i].exchange, 0, gs[i], loss=1.0 + i) for i in order]

@@ -27,6 +27,7 @@ from conftest import model
 from rlps import ParameterServerClient, shm
 from rlps.channel import MAX_MESSAGE_BYTES
 from rlps.client import RlpsClientError
+from rlps.errors import DeadlineExceeded
 from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.core import Settings
 from rlps.session import FRAME, LocalSession, Session, SocketSession, TcpSession, Watchdog, frame
@@ -306,9 +307,9 @@ def test_a_wait_at_the_barrier_ends_at_its_deadline_and_the_retry_completes_the_
         init, a, b = pair(h, kind)
         g = {k: np.ones_like(v) for k, v in init.items()}
         t0 = time.monotonic()
-        with pytest.raises(RlpsClientError) as e:
+        with pytest.raises(DeadlineExceeded) as e:
             a.exchange(0, g, timeout=0.5)  # b never pushes: the barrier cannot close
-        assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED and e.value.status == "DEADLINE_EXCEEDED"
         assert time.monotonic() - t0 < 5
         assert h.core.model.version == 0
         got = {}

@@ -18,8 +18,17 @@ from collections.abc import Container
 from dataclasses import fields
 from typing import Any
 
-from rlps.cli.flags import (FROM_STDIN, PPO_FLAGS, WORKER_CLIENT, CommandError, Group, UsageError, one_line, port,
-                            worker_training)
+from rlps.cli.flags import (
+    FROM_STDIN,
+    PPO_FLAGS,
+    WORKER_CLIENT,
+    CommandError,
+    Group,
+    UsageError,
+    one_line,
+    port,
+    worker_training,
+)
 from rlps.worker.config import PPOConfig, WorkerConfig
 
 #: ``--metrics-port`` values that ask for any free port (the kernel picks it; the worker prints it).
@@ -174,11 +183,9 @@ def address_from_stdin() -> str:
 
 def wait_for_server(cfg: WorkerConfig, seconds: float) -> None:
     """Wait up to `seconds` for a connection to the server (TLS included), else raise
-    RlpsClientError(UNAVAILABLE): a wrong address fails in seconds instead of after the
-    client's full retry schedule. Later outages are the client's job (retries, re-join)."""
-    import grpc
-
-    from rlps.client import RlpsClientError
+    Unavailable: a wrong address fails in seconds instead of after the client's full retry
+    schedule. Later outages are the client's job (retries, re-join)."""
+    from rlps import client
 
     def read(path: str | None) -> bytes | None:
         if not path:
@@ -186,18 +193,10 @@ def wait_for_server(cfg: WorkerConfig, seconds: float) -> None:
         with open(path, "rb") as f:
             return f.read()
 
-    if cfg.tls_ca or cfg.tls_cert:
-        creds = grpc.ssl_channel_credentials(read(cfg.tls_ca), read(cfg.tls_key), read(cfg.tls_cert))
-        channel = grpc.secure_channel(cfg.server, creds)
-    else:
-        channel = grpc.insecure_channel(cfg.server)
     try:
-        grpc.channel_ready_future(channel).result(timeout=seconds)
-    except grpc.FutureTimeoutError:
-        raise RlpsClientError(grpc.StatusCode.UNAVAILABLE,
-                              f"no connection within --connect-timeout {seconds:g} s") from None
-    finally:
-        channel.close()
+        client.wait_for_server(cfg.server, seconds, read(cfg.tls_ca), read(cfg.tls_key), read(cfg.tls_cert))
+    except client.Unavailable as e:
+        raise client.Unavailable(e.code, f"no connection within --connect-timeout {seconds:g} s") from None
 
 
 def run(args: argparse.Namespace) -> int:

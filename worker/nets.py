@@ -39,7 +39,6 @@ from torch import nn
 from rlps.worker.config import NET_SIZES
 
 
-
 def _mlp(sizes: list[int], out_gain: float, generator: torch.Generator) -> nn.Sequential:
     """tanh MLP with orthogonal init; the last layer gets ``out_gain``."""
     layers: list[nn.Module] = []

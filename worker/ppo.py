@@ -59,7 +59,6 @@ from rlps.worker.config import PPOConfig
 from rlps.worker.envs import ObsNorm, first_reset
 from rlps.worker.nets import ActorCritic
 
-
 # --------------------------------------------------------------------------- rollout
 
 

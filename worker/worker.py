@@ -56,14 +56,13 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 import torch
 
 from rlps.worker.config import ASYNC_ALGOS, WorkerConfig  # noqa: F401  (re-exported)
-from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, is_mujoco, make_worker_envs, seed_env, spaces
+from rlps.worker.envs import OBS_NORM_NAMES, ObsNorm, make_worker_envs, seed_env, spaces
 from rlps.worker.nets import ActorCritic, build_policy, parameter_count
 from rlps.worker.ppo import (
     DIAGNOSTICS,
@@ -190,10 +189,9 @@ class Worker:
     # ----------------------------------------------------------------- main loop
 
     def run(self) -> int:
-        import grpc
-
         from rlps import ParameterServerClient
-        from rlps.client import RlpsClientError
+        from rlps.cli.flags import CommandError
+        from rlps.errors import RlpsClientError
 
         cfg = self.cfg
         torch.set_num_threads(max(1, cfg.torch_threads))
@@ -258,9 +256,8 @@ class Worker:
             fedavg = str(info.settings.update_kind).lower().endswith("parameters")
             if cfg.algo in ASYNC_ALGOS:
                 if info.settings.mode != "async":
-                    raise RlpsClientError(grpc.StatusCode.FAILED_PRECONDITION,
-                                          f"--algo {cfg.algo} needs a server in async mode (rlps server --mode "
-                                          f"async); this one runs {info.settings.mode!r}")
+                    raise CommandError(f"--algo {cfg.algo} needs a server in async mode (rlps server --mode "
+                                       f"async); this one runs {info.settings.mode!r}")
                 # exactly n steps per environment
                 segments = dataclasses.replace(cfg.ppo, min_episodes=0, min_steps=cfg.n_steps * n)
                 self.loop(client, env, policy, norm, gen, segments, self.segment_round)
@@ -373,9 +370,7 @@ class Worker:
         weights, or None when --max-rounds is reached (that last update is pushed
         without waiting for the round to close; if it is stale, the worker goes on).
         """
-        import grpc
-
-        from rlps.client import RlpsClientError, StalePushError
+        from rlps.errors import DeadlineExceeded, StalePushError
 
         tensors = self.with_statistics(update, norm)
         metrics = dict(metrics or {})
@@ -394,13 +389,9 @@ class Worker:
                                           num_samples=int(samples), kind=kind, env_steps=int(self.pending_steps),
                                           metrics=metrics)
                     break
-                except StalePushError:
-                    raise
-                except RlpsClientError as e:
+                except DeadlineExceeded:
                     # A deadline at the barrier is not an error of this worker (the run waits
                     # for someone else): exchange again; the server deduplicates the push.
-                    if e.code != grpc.StatusCode.DEADLINE_EXCEEDED:
-                        raise
                     self.log(f"still waiting for version {w.version + 1} (barrier)")
         except StalePushError as e:
             return self.go_on_from_latest(client, policy, norm, e)
@@ -438,18 +429,14 @@ class Worker:
     def pull(self, client, min_version: int):
         """Wait for version >= min_version. A deadline at the barrier is not an error
         of this worker (the run waits for someone else): pull again."""
-        import grpc
-
-        from rlps.client import RlpsClientError
+        from rlps.errors import DeadlineExceeded
 
         t0 = time.perf_counter()
         try:
             while True:
                 try:
                     return client.pull(min_version=int(min_version))
-                except RlpsClientError as e:
-                    if e.code != grpc.StatusCode.DEADLINE_EXCEEDED:
-                        raise
+                except DeadlineExceeded:
                     self.log(f"still waiting for version {min_version} (barrier)")
         finally:
             self.metrics.pull_seconds.observe(time.perf_counter() - t0)

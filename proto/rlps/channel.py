@@ -40,17 +40,14 @@ grpcio sdist carries):
   connection, and every worker has its own connection with one stream;
   `grpc.http2.max_frame_size` made no measurable difference (1 MiB, 16 MiB - 1).
 
-Measured with bench/bench_server.py --only sweep (docs/benchmarks.md has the
-figures and the command); 40 MB model, one round, every worker its own
-connection. With BDP probing the server peaked at 5.3 GB once 256 pushes were
-in (0.8 GB for a whole round of 2 workers). Fixed windows: after 256 pushes
-0.94 GB with 64 KiB, 1.13 GB with 1 MiB, 3.2 GB with 4 MiB; capping the read
-buffer at 256 KiB took 64 KiB to 0.78 GB, what a round of 2 costs. Only a
-larger server window bought push speed (~20 %, with 4 MiB or BDP probing, at
-6-9 MiB per waiting push); the other settings moved push and pull speed no more
-than the run-to-run noise (+-0.1 GB/s): the Python gRPC stack, not the windows,
-sets it. The client's 4 MiB window speeds pulls a little and costs the server
-nothing. What still grows with k is the server's pull side,
+Measured with bench/bench_server.py --only sweep (docs/benchmarks.md, "gRPC windows",
+has the figures and the command): with BDP probing the server's memory grows with
+the pushes waiting at once; a fixed 64 KiB server window and a capped read buffer
+keep it near what one round of 2 costs. Only a larger server window bought push
+speed, at megabytes per waiting push; the other settings moved push and pull speed
+no more than the run-to-run noise: the Python gRPC stack, not the windows, sets it.
+The client's window speeds pulls a little and costs the server nothing. The values
+are in rlps.tuning. What still grows with k is the server's pull side,
 which no option bounds: each pull streaming at once holds its current chunk
 twice (the serialized bytes and the copy gRPC makes of them, SendMessageOperation
 in src/python/grpcio/grpc/_cython/_cygrpc/operation.pyx.pxi).
@@ -58,6 +55,7 @@ in src/python/grpcio/grpc/_cython/_cygrpc/operation.pyx.pxi).
 
 from __future__ import annotations
 
+from rlps.tuning import CLIENT_STREAM_WINDOW, READ_BUFFER_BYTES, SERVER_STREAM_WINDOW  # noqa: F401
 from rlps.wire import CHUNK_LIMIT
 
 #: Largest message either side accepts: one full data chunk plus room for a
@@ -65,15 +63,6 @@ from rlps.wire import CHUNK_LIMIT
 #: so the limit never has to grow with the model (protobuf caps one message near
 #: 2 GiB, so raising the limit does not scale).
 MAX_MESSAGE_BYTES: int = CHUNK_LIMIT + 4 * 1024 * 1024
-
-#: The server's per-stream receive window (HTTP/2 SETTINGS_INITIAL_WINDOW_SIZE):
-#: what a push waiting for a staging buffer can park in the server.
-SERVER_STREAM_WINDOW: int = 64 * 1024
-#: A client's per-stream receive window: one stream per worker, so it costs the
-#: worker 4 MiB at most and lets pulls stream without waiting on window updates.
-CLIENT_STREAM_WINDOW: int = 4 * 1024 * 1024
-#: Upper bound of a connection's preallocated TCP read buffer (both sides).
-READ_BUFFER_BYTES: int = 256 * 1024
 
 _COMMON: list[tuple[str, int]] = [
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),

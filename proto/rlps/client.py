@@ -13,8 +13,8 @@ import logging
 import os
 import random
 import threading
-import uuid
 import time
+import uuid
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator, Mapping, TypeVar
 
@@ -23,12 +23,25 @@ import numpy as np
 
 from rlps import shm
 from rlps.channel import CLIENT_OPTIONS
+from rlps.errors import DeadlineExceeded, RlpsClientError, StalePushError, Unavailable  # noqa: F401  (re-exported)
 from rlps.parallel import copy_bytes
 from rlps.session import LocalSession, Session, SessionRefused, SocketSession, TcpSession, Watchdog, tcp_host
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import (DEFAULT_CHUNK_BYTES, DTYPE_NAMES, INLINE_LIMIT, ROLE_NAMES, Spec, chunk_data,
-                       chunk_decoder, encode_chunk, iter_chunks, payload_views, specs_of, split)
+from rlps.wire import (
+    DEFAULT_CHUNK_BYTES,
+    DTYPE_NAMES,
+    INLINE_LIMIT,
+    ROLE_NAMES,
+    Spec,
+    chunk_data,
+    chunk_decoder,
+    encode_chunk,
+    iter_chunks,
+    payload_views,
+    specs_of,
+    split,
+)
 
 log = logging.getLogger("rlps.client")
 T = TypeVar("T")
@@ -39,24 +52,6 @@ _KINDS = {v: k for k, v in _KIND_NAMES.items()}
 def _env_on(name: str) -> bool:
     """An on/off environment switch, on unless set to 0, false or off."""
     return os.environ.get(name, "1").lower() not in ("0", "false", "off")
-
-
-class RlpsClientError(Exception):
-    """A call the server refused; `code` and `details` are the gRPC status."""
-
-    def __init__(self, code: grpc.StatusCode, details: str, reason: str = ""):
-        super().__init__(f"{code.name}: {details}")
-        #: the server's machine-readable reason (trailing metadata rlps-reason), e.g.
-        #: "stale_version", "future_version", "not_initialized", "wrong_shape".
-        self.code, self.details, self.reason = code, details, reason
-
-
-class StalePushError(RlpsClientError):
-    """The round this push was for has closed (or is not open yet): pull and carry on.
-
-    From exchange(), `weights` holds the latest released weights, sent with the refusal."""
-
-    weights: "Weights | None" = None
 
 
 @dataclass(frozen=True)
@@ -119,6 +114,24 @@ def _reason(e: grpc.RpcError) -> str:
         return dict(e.trailing_metadata() or ()).get("rlps-reason", "")
     except Exception:  # an error raised before the call had metadata
         return ""
+
+
+def wait_for_server(target: str, seconds: float, root_certificates: bytes | None = None,
+                    private_key: bytes | None = None, certificate_chain: bytes | None = None) -> None:
+    """Wait up to ``seconds`` for a connection to the server at ``target`` (TLS when
+    certificates are given), else raise Unavailable: a wrong address fails in seconds
+    instead of after a client's full retry schedule."""
+    if root_certificates or certificate_chain:
+        creds = grpc.ssl_channel_credentials(root_certificates, private_key, certificate_chain)
+        channel = grpc.secure_channel(target, creds)
+    else:
+        channel = grpc.insecure_channel(target)
+    try:
+        grpc.channel_ready_future(channel).result(timeout=seconds)
+    except grpc.FutureTimeoutError:
+        raise Unavailable(grpc.StatusCode.UNAVAILABLE, f"no connection within {seconds:g} s") from None
+    finally:
+        channel.close()
 
 
 class ParameterServerClient:
@@ -386,7 +399,7 @@ class ParameterServerClient:
                     if self.on_rejoin is not None:
                         self.on_rejoin(info)
                     continue
-                raise RlpsClientError(code, e.details(), _reason(e)) from None
+                raise RlpsClientError.of(code, e.details(), _reason(e)) from None
 
     # ----------------------------------------------------------- membership
     def join(self, tensors: Mapping[str, object] | None = None, statistics: Iterable[str] = ()) -> JoinInfo:
@@ -532,8 +545,7 @@ class ParameterServerClient:
 
     def _specs_of(self, header: pb.PullHeader) -> list[Spec]:
         """The specs a pull's header lists, parsed once per layout: every pull repeats them, and
-        comparing the field with the last one is a tenth of parsing it (29 tensors: 9 against
-        84 us)."""
+        comparing the field with the last one costs a fraction of parsing it."""
         last = self._pulled_layout
         if last is not None and last[0] == header.tensors:
             return last[1]

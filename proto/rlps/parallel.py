@@ -13,9 +13,8 @@ from typing import Callable
 
 import numpy as np
 
-#: Arrays at least this many elements are split across threads (smaller ones are
-#: faster in one call than the hand-off costs).
-PARALLEL_MIN = 1 << 21
+from rlps.tuning import PARALLEL_MIN
+
 THREADS = max(1, min(4, os.cpu_count() or 1))
 _pool: ThreadPoolExecutor | None = None
 
@@ -39,10 +38,9 @@ def parallel(n: int, fn: Callable[[int, int], object], min_n: int = PARALLEL_MIN
 
 def copy_bytes(dst: memoryview, src: memoryview) -> None:
     """dst[:] = src for two equally long byte views, on every core from PARALLEL_MIN float32
-    elements' worth of bytes (8 MiB; a 3 MB copy split in two cost more in hand-offs than the
-    second core gave). Below that, one memoryview assignment: a single memcpy, where NumPy's
-    dispatch costs more than a small copy itself when its code is not in the cache (a 36 KB
-    copy once per round: 11 against 15 us)."""
+    elements' worth of bytes (below it the hand-offs cost more than the second core gives).
+    Below that, one memoryview assignment: a single memcpy, where NumPy's dispatch costs more
+    than a small copy itself when its code is not in the cache."""
     if len(src) < PARALLEL_MIN * 4:
         memoryview(dst).cast("B")[:] = memoryview(src).cast("B")
         return

@@ -28,6 +28,7 @@ from typing import Any
 import grpc
 
 from rlps.channel import MAX_MESSAGE_BYTES, tune_session_socket
+from rlps.tuning import CLIENT_READ_AHEAD
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import chunk_decoder, data_header, data_length, encode_chunk, varint
 
@@ -249,8 +250,7 @@ def tcp_host(target: str) -> str | None:
     return t.split(":")[0] or None
 
 
-#: What a socket session reads ahead of the frame it asks for, at most (one buffer per session).
-READ_AHEAD = 1 << 16
+READ_AHEAD = CLIENT_READ_AHEAD
 
 
 class SocketSession:
@@ -260,8 +260,7 @@ class SocketSession:
     watchdog shuts it down when an operation's deadline passes (a blocked read or write
     returns and the operation fails with DEADLINE_EXCEEDED). Per-call socket timeouts would
     cost an ioctl and a poll around every read and write, each a release of the GIL that
-    other client threads of the process then wait behind (8 client threads at the barrier:
-    the last of them held the new weights 0.1-0.3 ms later)."""
+    other client threads of the process then wait behind."""
 
     def __init__(self, sock: socket.socket, token: str | None, watchdog: Watchdog):
         """`sock`: connected, with the connect timeout set; this sends the token frame."""

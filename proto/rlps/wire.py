@@ -15,15 +15,13 @@ from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from rlps.tuning import DEFAULT_CHUNK_BYTES, INLINE_PAYLOAD_BYTES  # noqa: F401  (DEFAULT_CHUNK_BYTES: re-exported)
 from rlps.v1 import parameter_server_pb2 as pb
 
 #: Hard limit of one data chunk, as written in the .proto (Limits.CHUNK_LIMIT).
 CHUNK_LIMIT: int = pb.CHUNK_LIMIT
-#: Default chunk size: on this project's loopback measurements, client streaming in
-#: 1-4 MiB chunks moved 1.0-1.7 GB/s, one unary message with a bytes field 0.10-0.22 GB/s.
-DEFAULT_CHUNK_BYTES: int = 2 * 1024 * 1024
-#: Payloads up to this size travel inside their header on a Session (one message, not two).
-INLINE_LIMIT: int = 1 << 20
+#: Payloads up to this size travel inside their header on a Session (rlps.tuning).
+INLINE_LIMIT: int = INLINE_PAYLOAD_BYTES
 
 _DTYPES: dict[int, np.dtype] = {
     pb.FLOAT32: np.dtype("<f4"),
