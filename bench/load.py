@@ -27,7 +27,7 @@ all --workers pushes (soak) or no worker twice (churn).
 --churn: after each pull a worker leaves with probability --churn-rate, waits U(0, --rejoin-delay) s and
 joins again under one of --names-per-slot names of its slot (new the first time, returning
 later), so about churn-rate of the workers leave and join per round. The barrier: once
---workers names have joined, core._need() is 1 and a round waits for the *active* workers only,
+--workers names have joined, the barrier's need() is 1 and a round waits for the *active* workers only,
 so a Leave closes the round without the leaver; a worker that joins mid-round is active and
 the round waits for its push. --min-workers 1 and a short --barrier-timeout close a round
 whose joiner never pushes (dropped as a straggler; it joins again at its next churn or is

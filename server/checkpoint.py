@@ -50,7 +50,7 @@ def encode(core) -> bytes:
         "rounds_completed": str(rounds),
         "env_steps": str(env_steps),
         # async mode: the scores the score-weighted rules weigh the next push against
-        "async_window": json.dumps(list(core._window)),
+        "async_window": json.dumps(list(core.policy.window)),
     }
     return st_save(tensors, metadata=meta)
 
@@ -116,7 +116,7 @@ def restore(core, path: str | os.PathLike) -> None:
         core.model.optimizer.load_state_dict({"state": state, "param_groups": groups})
     core.rounds_completed = int(meta.get("rounds_completed", 0))
     core.env_steps = int(meta.get("env_steps", 0))
-    core._window.extend(float(x) for x in json.loads(meta.get("async_window", "[]")))  # older checkpoints: none
+    core.policy.window.extend(float(x) for x in json.loads(meta.get("async_window", "[]")))  # older checkpoints: none
     core.model.release()
 
 

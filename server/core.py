@@ -1,5 +1,5 @@
-"""The transport-free core of the parameter server: membership, the synchronous
-barrier, folding pushes into running sums, and releasing versions.
+"""The transport-free core of the parameter server: membership, the open round, folding
+pushes into running sums, the close (rule, step) and releasing versions.
 
 The gRPC servicer is a thin layer over this class; tests drive it directly
 with asyncio. Everything runs on one event loop, so state changes between two
@@ -25,28 +25,19 @@ The synchronous round (one per version):
     step, release of v + 1, and every waiting pull wakes. Pushes are
     acknowledged once folded, not when the round closes.
 
-The asynchronous mode (`--mode async`) is a second barrier policy of the same core,
-not a second core: every accepted push is a one-push round. A push is staged and
-validated as in sync mode, then waits for the apply lock (pushes are applied one at
-a time, in the order their bytes finished arriving), is folded into the emptied
-sums, and closes its round at once through the same `_close` (rule, step,
-release, round log, checkpoints): one optimizer step and one new version per
-push. A push computed on a version more than `max_staleness` behind the latest is
-refused (reason `too_stale`); the score-weighted rules weigh a push against the
-scores of the last `async_window` applied pushes (itself included) instead of a
-round's. The order of concurrent pushes depends on their arrival, so async runs
-are not bit-for-bit reproducible across runs (sync runs are).
+How pushes become rounds is the policy's (policy.py): the synchronous barrier above, or
+the asynchronous apply (`--mode async`), where every accepted push is a one-push round
+closed through the same `_close`. A push's bytes reach the fold through intake.py, its
+tensors are checked by layout.py.
 """
 
 from __future__ import annotations
 
 import asyncio
-import itertools
 import logging
 import math
 import time
-from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, AsyncIterator, Awaitable, Callable, Sequence
 
 import numpy as np
@@ -57,6 +48,7 @@ from rlps.server.intake import InlinePayload, Staging, expect_no_data, norm_in_c
 from rlps.server.layout import PushLayouts, check_fits, diff, parse_specs
 from rlps.server.metrics import ServerMetrics
 from rlps.server.model import Model, torch_threads
+from rlps.server.policy import AsyncApply, Policy, SyncBarrier
 from rlps.server.records import (
     Ack,
     Joined,
@@ -129,6 +121,11 @@ class Arrival:
     #: async mode: latest version minus the pushed one, when the push was applied.
     staleness: int = 0
 
+    def set_norm(self, norm: float | None) -> None:
+        """The push's norm, when its check measured it (None: its fold will)."""
+        if norm is not None:
+            self.norm = norm
+
 
 @dataclass(eq=False)
 class _Waiter:
@@ -191,12 +188,8 @@ class ParameterServerCore:
         #: to run afterwards off the event loop (used for checkpoints).
         self.after_step: Callable[["ParameterServerCore"], Callable[[], None] | None] | None = None
         self._background: set[asyncio.Future] = set()
-        #: async mode: pushes between their header and their answer, by worker id; the
-        #: lock that applies them one at a time; the scores of the latest applied pushes.
-        self.asynchronous = settings.mode == "async"
-        self._pending: dict[str, Arrival] = {}
-        self._apply_lock = asyncio.Lock()
-        self._window: deque[float] = deque(maxlen=settings.effective_window)
+        #: How pushes become rounds: the barrier, or the async apply (policy.py).
+        self.policy: Policy = AsyncApply(self) if settings.mode == "async" else SyncBarrier(self)
 
     @property
     def version(self) -> int:
@@ -330,152 +323,18 @@ class ParameterServerCore:
         if not self.model.initialized:
             raise errors.StaleVersion("the server holds no weights yet: push INITIAL first", "not_initialized")
         specs = self._push_specs(header.tensors)
-        version = header.version
-        if self.asynchronous:
-            return await self._push_async(member, header, data, specs, metrics)
-        # A retry while an earlier attempt still streams: that attempt's outcome decides.
-        while (previous := self.round.arrivals.get(member.worker_id)) is not None and not previous.folded:
-            await asyncio.shield(previous.done)
-        if member.last_version == version:
-            return self._ack(version, duplicate=True)
-        if version != self.model.version or self.round.closing:
-            if not member.active:
-                # A dropped straggler that pushes late is alive: wait for it again.
-                member.active = True
-                self._update_active_gauge()
-            if version > self.model.version:
-                raise errors.StaleVersion(
-                    f"version {version} is from the future: the open round is {self.model.version}",
-                    "future_version")
-            raise errors.StaleVersion(
-                f"stale push: version {version} is closed, the open round is "
-                f"{self.model.version + (1 if self.round.closing else 0)}; pull the latest weights")
-        segment = segment_of(member, header, specs) if header.HasField("shm") else None
-        arrival = self._arrival(member, header, metrics)
-        self.round.arrivals[member.worker_id] = arrival
-        member.active = True
-        now = time.monotonic()
-        if self.round.first_push is None:
-            self.round.first_push = now
-            self.round.timer = asyncio.get_running_loop().call_later(
-                self.settings.barrier_timeout, self._on_timeout, self.round)
-        self._drop_stragglers_if_due()
-        self._wake_turns()
-        work, buffer = await self._receive_push(arrival, header, data, specs, segment)
-        if arrival.folded:  # folded with the pushes before it, in one pass: committed already
-            return self._ack(version)
-        if self.model.nbytes < INLINE_BYTES:
-            # Folded on the event loop: nothing in _commit suspends, so no cancel can land
-            # midway, and this push waits for the release (released_version) before the close
-            # runs: the round's last pusher is answered with the others at the release.
-            return await self._commit(work, arrival, buffer, version)
-        # From here the push is committed: a fold in a thread cannot be stopped, so the fold
-        # and its bookkeeping run to the end even if this handler is cancelled (a retry then
-        # finds the push in and is acknowledged as a duplicate, never folded twice).
-        commit = asyncio.ensure_future(self._commit(work, arrival, buffer, version))
-        commit.add_done_callback(_retrieved)
-        return await asyncio.shield(commit)
+        return await self.policy.push(member, header, data, specs, metrics)
 
-    async def _commit(self, work: tuple, arrival: Arrival, buffer: bytearray | None, version: int) -> Ack:
-        followers = self._followers(arrival)
-        try:
-            if followers:
-                followers = self._fold_together(arrival, followers)
-            else:
-                await self._offload(*work)
-        except BaseException:
-            self._abandon(arrival, buffer)
-            raise
-        self._folded(arrival, buffer, version)
-        for a in followers:
-            self._folded(a, a.ready[3], version)
-            a.turn.set()  # its handler answers it
-        self._wake_turns()
-        self._close_soon()
-        return self._ack(version)
-
-    def _folded(self, arrival: Arrival, buffer: bytearray | None, version: int) -> None:
-        """The bookkeeping of a push that is in the round's sums."""
+    def count_folded(self, arrival: Arrival, buffer: bytearray | None, version: int) -> None:
+        """The bookkeeping of a push that is in the round's sums (its answer is the policy's)."""
         member = arrival.member
         arrival.folded = True
         member.last_push_at = time.monotonic()
         arrival.lag = member.last_push_at - self.round.first_push
         member.last_version = version
         member.pushes += 1
-        arrival.done.set_result(True)
         self.staging.give_back(arrival, buffer)
         self._observe_push(arrival)
-
-    def _followers(self, arrival: Arrival) -> list[Arrival]:
-        """The pushes whose turns come right after this one's and that are in already, when
-        they can fold with it in one pass (`_fold_together`): small models (folded on the
-        event loop, so nothing can happen to them meanwhile), sums (not a buffered rule),
-        no clipping, the same plan. In worker-index order, as the turns would go."""
-        if (self.model.nbytes >= INLINE_BYTES or self.clip_norm is not None
-                or not isinstance(self.sums, RoundSums) or arrival.ready is None):
-            return []
-        runs, out = self._runs(arrival.ready[0]), []
-        # members are in index order (a member's index is its place): the ones after this push's
-        for m in itertools.islice(self.members.values(), arrival.member.index + 1, None):
-            if not m.active:
-                continue
-            a = self.round.arrivals.get(m.worker_id)
-            if a is None and self.round.timed_out:
-                continue  # not waited for: the turns skip it too
-            # A push whose turn is set already is its own handler's to fold (an inactive
-            # leader's turn can come with the next one's): taking it too would fold it twice.
-            if (a is None or a.folded or a.ready is None or a.turn.is_set()
-                    or self._runs(a.ready[0]) is not runs):
-                break
-            out.append(a)
-        return out
-
-    def _fold_together(self, leader: Arrival, followers: list[Arrival]) -> list[Arrival]:
-        """Check the shared-memory pushes among them, then fold the leader and the followers
-        up to the first that fails its check with RoundSums.fold_many: the sums of folding
-        them one by one, bit for bit. Returns the followers folded (one that failed is refused
-        at its own turn, which comes next); the leader's own refusal raises, folding none."""
-        group = []
-        for a in (leader, *followers):
-            specs, payload, in_shm, _ = a.ready
-            if in_shm:
-                try:
-                    _set_norm(a, validate(specs, payload, self._runs(specs)))
-                except errors.Refused:
-                    if a is leader:
-                        raise
-                    break
-            group.append(a)
-        self.sums.fold_many([a.ready[1] for a in group], self._runs(leader.ready[0]), [a.score for a in group])
-        for a in group:
-            if a.ready[2]:
-                self._count_shm_push(a.ready[0])
-        self.metrics.folded_together.inc(len(group) - 1)
-        return group[1:]
-
-    # ------------------------------------------------------------- async policy
-    async def _push_async(self, member: Member, header: pb.PushHeader, data: AsyncIterator[bytes],
-                          specs: list[Spec], metrics: dict[str, float]) -> Ack:
-        """One push applied at once (async mode): staged and validated as in sync mode, then
-        folded and closed as a one-push round under the apply lock (arrival order)."""
-        version = header.version
-        # A retry while an earlier attempt is still in flight: that attempt's outcome decides.
-        while (previous := self._pending.get(member.worker_id)) is not None:
-            await asyncio.shield(previous.done)
-        if member.last_version == version:
-            return replace(member.last_ack, duplicate=True) if member.last_ack else self._ack(version, True)
-        self._check_staleness(version, self.released)
-        segment = segment_of(member, header, specs) if header.HasField("shm") else None
-        arrival = self._arrival(member, header, metrics)
-        arrival.turn.set()  # no barrier order: the apply lock serialises
-        self._pending[member.worker_id] = arrival
-        member.active = True
-        work, buffer = await self._receive_push(arrival, header, data, specs, segment, then=self._apply_lock.acquire)
-        # Committed as in sync mode: the fold and the close run to the end even if this
-        # handler is cancelled (a retry then gets the answer as a duplicate).
-        commit = asyncio.ensure_future(self._commit_async(work, arrival, buffer, version))
-        commit.add_done_callback(_retrieved)
-        return await asyncio.shield(commit)
 
     def _arrival(self, member: Member, header: pb.PushHeader, metrics: dict[str, float]) -> Arrival:
         update = Update(header.reward, header.loss, header.num_samples)
@@ -498,7 +357,7 @@ class ParameterServerCore:
             else:
                 buffer = None if isinstance(data, InlinePayload) else await self.staging.take(arrival)
                 payload = await receive(specs, data, header.total_bytes, buffer)
-                _set_norm(arrival, await self._checked(specs, payload, self._runs(specs)))
+                arrival.set_norm(await self._checked(specs, payload, self._runs(specs)))
                 arrival.ready = (specs, payload, False, buffer)
                 await self._wait(arrival.turn)
                 work = (self._fold, specs, payload, arrival)
@@ -510,59 +369,11 @@ class ParameterServerCore:
             raise
         return work, buffer
 
-    def _check_staleness(self, version: int, latest: int) -> None:
-        if version > latest:
-            raise errors.StaleVersion(f"version {version} is from the future: the latest is {latest}",
-                                      "future_version")
-        limit = self.settings.max_staleness
-        if limit is not None and latest - version > limit:
-            raise errors.StaleVersion(
-                f"too stale: version {version} is {latest - version} behind the latest ({latest}), "
-                f"more than --max-staleness {limit}; pull the latest weights", "too_stale")
-
-    async def _commit_async(self, work: tuple, arrival: Arrival, buffer: bytearray | None, version: int) -> Ack:
-        """Under the apply lock: fold into the empty sums and close the one-push round."""
-        member = arrival.member
-        try:
-            try:
-                # No close is running (the lock's previous holder waited for its own).
-                self._check_staleness(version, self.model.version)
-                arrival.staleness = self.model.version - version
-                self.round.arrivals[member.worker_id] = arrival
-                self.round.first_push = time.monotonic()
-                await self._offload(*work)
-            except BaseException:
-                self._abandon(arrival, buffer)
-                raise
-            arrival.folded = True
-            member.last_push_at = time.monotonic()
-            arrival.lag = member.last_push_at - self.round.first_push
-            member.last_version = version
-            member.pushes += 1
-            self.staging.give_back(arrival, buffer)
-            self._observe_push(arrival)
-            self.metrics.push_staleness.observe(arrival.staleness)
-            self._window.append(arrival.score)
-            self._close_soon()
-            await self.round.close_task
-            member.last_ack = ack = Ack(round=self.model.version - 1, next_version=self.model.version)
-            if self._pending.get(member.worker_id) is arrival:
-                del self._pending[member.worker_id]
-            arrival.done.set_result(True)
-            return ack
-        finally:
-            if not arrival.done.done():  # an unexpected failure after the fold: never wedge a retry
-                if self._pending.get(member.worker_id) is arrival:
-                    del self._pending[member.worker_id]
-                arrival.done.set_result(False)
-            self._apply_lock.release()
-
     def _abandon(self, arrival: Arrival, buffer: bytearray | None) -> None:
         """A push that failed or was cut off before its fold: it leaves the round unchanged."""
         if self.round.arrivals.get(arrival.member.worker_id) is arrival:
             del self.round.arrivals[arrival.member.worker_id]
-        if self._pending.get(arrival.member.worker_id) is arrival:
-            del self._pending[arrival.member.worker_id]
+        self.policy.forget(arrival)
         arrival.done.set_result(False)
         self._drop_stragglers_if_due()  # past the timeout, a failed push makes its worker a straggler
         self.staging.give_back(arrival, buffer)
@@ -604,7 +415,7 @@ class ParameterServerCore:
 
     # ------------------------------------------------------------- data path
     async def _checked(self, specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float | None:
-        """Validate a streamed payload (`_validate`) and count its bytes."""
+        """Validate a streamed payload (`intake.validate`) and count its bytes."""
         norm = await self._offload(validate, specs, payload, runs)
         self.metrics.push_bytes.inc(len(payload))
         return norm
@@ -639,7 +450,7 @@ class ParameterServerCore:
             arrival.norm = out
 
     def _validate_and_fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
-        _set_norm(arrival, validate(specs, payload, self._runs(specs)))
+        arrival.set_norm(validate(specs, payload, self._runs(specs)))
         self._fold(specs, payload, arrival)
         self._count_shm_push(specs)
 
@@ -660,50 +471,24 @@ class ParameterServerCore:
         if not event.is_set():
             await event.wait()
 
-    def _blocking_index(self) -> int | None:
-        """The lowest index whose fold the round waits for: active, not folded, and
-        (before the timeout) whether or not it has pushed yet. None in async mode."""
-        if self.asynchronous:
-            return None
-        best = None
-        for m in self.members.values():
-            if not m.active or (best is not None and m.index >= best):
-                continue
-            a = self.round.arrivals.get(m.worker_id)
-            if (a is not None and a.folded) or (a is None and self.round.timed_out):
-                continue
-            best = m.index
-        return best
-
     def _may_fold(self, arrival: Arrival) -> bool:
-        """Fold in worker-index order: every lower active worker is already in."""
-        b = self._blocking_index()
+        """Fold in the policy's order (worker-index order: every lower active worker is in)."""
+        b = self.policy.blocking_index()
         return b is None or arrival.member.index <= b
 
     def _wake_turns(self) -> None:
         """After any change of the round: let the push(es) whose turn it is fold."""
-        b = self._blocking_index()
+        b = self.policy.blocking_index()
         for a in self.round.arrivals.values():
             if not a.folded and not a.turn.is_set() and (b is None or a.member.index <= b):
                 a.turn.set()
         if self.staging.waiting:
             self.staging.grant()
 
-    def _need(self) -> int:
-        # Until `barrier_size` workers have joined, a round waits for that many
-        # pushes (the barrier assembles); afterwards it waits for the active
-        # workers (a dropped straggler or a worker that left is not waited for).
-        return self.settings.barrier_size if len(self.members) < self.settings.barrier_size else 1
-
     def _ready_to_close(self) -> bool:
         if self.round.closing or not self.round.arrivals or any(not a.folded for a in self.round.arrivals.values()):
             return False
-        if self.asynchronous:  # a one-push round
-            return True
-        active = {m.worker_id for m in self.members.values() if m.active}
-        if active <= self.round.arrivals.keys() and len(self.round.arrivals) >= self._need():
-            return True
-        return self.round.timed_out and len(self.round.arrivals) >= self.settings.min_workers
+        return self.policy.complete()
 
     def _on_timeout(self, rnd: Round) -> None:
         if rnd is not self.round or rnd.closing:
@@ -743,9 +528,7 @@ class ParameterServerCore:
             self._drop_stragglers_if_due()
         arrivals = sorted(self.round.arrivals.values(), key=lambda a: a.member.index)
         scores = [a.score for a in arrivals]
-        # Async: a scored rule weighs the push against the window of the latest pushes' scores.
-        window = list(self._window) if self.asynchronous and self.rule.scored else scores
-        alpha, beta = self.rule.coefficients(window, self.h)
+        alpha, beta = self.rule.coefficients(self.policy.weighed(scores), self.h)
         weights = [alpha * s + beta for s in scores]  # as NumPy's float64 would compute each
         # A buffered rule's (effective weights, discarded fractions), set by _step.
         self._robust = None
@@ -832,7 +615,7 @@ class ParameterServerCore:
                     "env_steps": a.env_steps, "lag": a.lag, "metrics": a.metrics, "norm": a.norm,
                     "clipped": a.clipped, "discarded": float(d)}
                    for a, w, d in zip(arrivals, weights, discarded)]
-        if self.asynchronous:
+        if self.policy.asynchronous:
             for entry, a in zip(workers, arrivals):
                 entry["staleness"] = a.staleness
         return RoundRecord(
@@ -942,18 +725,6 @@ class ParameterServerCore:
 def _mean(values: list[float]) -> float:
     """The exactly rounded mean (math.fsum; a tenth of np.mean's cost on a round's few values)."""
     return math.fsum(values) / len(values)
-
-
-def _set_norm(arrival: Arrival, norm: float | None) -> None:
-    if norm is not None:
-        arrival.norm = norm
-
-
-def _retrieved(task: asyncio.Future) -> None:
-    """Mark a commit's outcome as seen: its handler may have gone (the refusal it raised was
-    for that handler alone, and the round has been cleaned up)."""
-    if not task.cancelled():
-        task.exception()
 
 
 def _after_release(job: Callable[[], None], version: int) -> None:

@@ -205,7 +205,7 @@ def test_core_push_that_goes_stale_while_streaming_is_refused():
         with pytest.raises(errors.StaleVersion) as e:
             await held
         assert e.value.reason == "too_stale"
-        assert core.version == 1 and bytes(core.model.snapshot) == before and not core._pending
+        assert core.version == 1 and bytes(core.model.snapshot) == before and not core.policy.pending
         # The refused worker pulls and pushes again: applied.
         assert (await core.push(header(a, 1, grads(init, 1.0)), chunks(grads(init, 1.0)))).next_version == 2
 
@@ -244,10 +244,10 @@ def test_resume_keeps_the_score_window(make_server, tmp_path):
     (c0,) = clients(s, 1, init)
     for v, loss in enumerate((1.0, 4.0, 9.0)):
         c0.push(v, grads(init, 1.0), loss=loss)
-    window = s.call(lambda: list(s.core._window))
+    window = s.call(lambda: list(s.core.policy.window))
     s.stop()
     r = make_server(**kw, resume=True, round_log=str(tmp_path / "r.jsonl"))
-    assert r.call(lambda: list(r.core._window)) == window == [1.0, 4.0, 9.0]
+    assert r.call(lambda: list(r.core.policy.window)) == window == [1.0, 4.0, 9.0]
     (c,) = clients(r, 1, init)
     c.push(3, grads(init, 1.0), loss=2.0)
     (rec,) = lines(tmp_path / "r.jsonl")

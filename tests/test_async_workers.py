@@ -158,7 +158,7 @@ def test_worker_killed_mid_push_changes_nothing(make_server, tmp_path):
     try:
         wait_for_line(log, "mid-push", victim, timeout=60)
         deadline = time.monotonic() + 10
-        while not s.call(lambda: any(a.member.name == "victim" for a in s.core._pending.values())):
+        while not s.call(lambda: any(a.member.name == "victim" for a in s.core.policy.pending.values())):
             assert time.monotonic() < deadline, "the half push never reached the server"
             time.sleep(0.02)
         before = weights_bytes(s)
@@ -169,7 +169,7 @@ def test_worker_killed_mid_push_changes_nothing(make_server, tmp_path):
             assert time.monotonic() < deadline, "the cut stream was never counted"
             time.sleep(0.05)
         assert weights_bytes(s) == before and s.call(lambda: s.core.model.version) == 0
-        assert s.call(lambda: dict(s.core._pending)) == {}
+        assert s.call(lambda: dict(s.core.policy.pending)) == {}
     finally:
         if victim.poll() is None:
             victim.kill()

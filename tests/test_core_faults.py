@@ -243,7 +243,7 @@ def test_push_folded_by_the_one_before_it_then_cancelled_counts_once():
         g = {"a": np.ones(8, np.float32)}
         task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g)))
         await _ready(core, ["w1"])
-        a1, fold_together = core.arrivals["w1"], core._fold_together
+        a1, fold_together = core.arrivals["w1"], core.policy._fold_together
 
         def then_cancel(*args):  # w1's handler is cancelled right after w0's pass folded it
             folded = fold_together(*args)
@@ -251,7 +251,7 @@ def test_push_folded_by_the_one_before_it_then_cancelled_counts_once():
             task.cancel()
             return folded
 
-        core._fold_together = then_cancel
+        core.policy._fold_together = then_cancel
         await core.push(header("w0", 0, g), chunks(g))
         with pytest.raises(asyncio.CancelledError):
             await task
