@@ -54,7 +54,11 @@ def run(n: int, steps: int, optimizer: str, threads: int) -> dict[str, float]:
         for p in params:
             p.grad = None
 
-    ways = {"direct": lambda: optimizer_step(opt, grads), "public": public}
+    def direct() -> None:
+        with torch.no_grad():  # as the server's Model steps
+            optimizer_step(opt, grads)
+
+    ways = {"direct": direct, "public": public}
     for i in range(steps):
         for name in (("direct", "public") if i % 2 == 0 else ("public", "direct")):
             evict += 1.0  # cold caches, as in a round
