@@ -59,6 +59,7 @@ from rlps.server.records import (
     check_metrics,
     mean_metrics,
 )
+from rlps.server.release import AtRelease, Releases
 from rlps.server.released import Released
 from rlps.server.rules import Robust, Update, make_rule
 from rlps.server.settings import Settings
@@ -127,14 +128,6 @@ class Arrival:
             self.norm = norm
 
 
-@dataclass(eq=False)
-class _Waiter:
-    """A wait for a release whose caller can answer at the release itself."""
-    min_version: int
-    at_release: Callable[[Released], Callable[[], None] | None]
-    answered: bool = False
-
-
 @dataclass
 class Round:
     """The open round: replaced whole when it closes, so nothing is reset by hand."""
@@ -172,8 +165,7 @@ class ParameterServerCore:
         self._initial_lock = asyncio.Lock()
         self._layouts = PushLayouts([])  # the run's layout (none yet: every tensor is unknown)
         self._plans: dict[tuple, list] = {}
-        self._release_event = asyncio.Event()
-        self._waiters: dict[_Waiter, None] = {}  # waits with an at_release, in arrival order
+        self.releases = Releases(self._released_for, lambda: self.model.released, self.metrics)
         self._start = time.monotonic()
         self.round = Round(opened=self._start)
         self.rounds_completed = 0
@@ -235,34 +227,15 @@ class ParameterServerCore:
 
     # -------------------------------------------------------------------- pulls
     async def released_version(self, min_version: int, worker_id: str = "",
-                               at_release: Callable[[Released], Callable[[], None] | None] | None = None
-                               ) -> Released:
-        """Wait until a version >= min_version is released; return the latest.
+                               at_release: AtRelease | None = None) -> Released:
+        """Wait until a version >= min_version is released; return the latest (release.py:
+        `at_release` answers the caller at the release itself).
 
         An unknown (non-empty) worker id is refused: after a server restart the
-        version a worker waits for may never come, so it must join again.
-
-        `at_release(released)`, if given and the wait is not over at once, is called at the
-        release itself, before any waiter wakes: a session that can answer there and then
-        returns the write to do (the answers of a round then go out one after another at the
-        release, not one per waking task); the wait still returns the version afterwards.
-        """
+        version a worker waits for may never come, so it must join again."""
         if worker_id:
             self._member(worker_id)
-        waiter = None
-        try:
-            while not self._released_for(min_version):
-                if at_release is not None and waiter is None:
-                    waiter = _Waiter(min_version, at_release)
-                    self._waiters[waiter] = None
-                await self._release_event.wait()
-        finally:
-            if waiter is not None:
-                self._waiters.pop(waiter, None)
-        released = self.model.released
-        if waiter is None or not waiter.answered:
-            self.metrics.pull_bytes.inc(len(released.view))
-        return released
+        return await self.releases.wait(min_version, at_release)
 
     def _released_for(self, min_version: int) -> bool:
         return self.model.initialized and self.model.version >= min_version and not self.round.closing
@@ -271,33 +244,6 @@ class ParameterServerCore:
         """released_version as (version, specs, bytes) for callers that read at once."""
         r = await self.released_version(min_version, worker_id)
         return r.version, r.specs, r.view
-
-    def _announce_release(self) -> None:
-        """Answer the waiters that can answer now (`released_version`'s at_release), then wake all.
-
-        Every answer is prepared and counted (its metrics) first and then all are written back
-        to back: each socket write runs the kernel's network path, after which the next
-        answer's Python and Prometheus code would run with cold caches again."""
-        released = self.model.released
-        sends = []
-        for waiter in [w for w in self._waiters if self._released_for(w.min_version)]:
-            del self._waiters[waiter]
-            try:
-                send = waiter.at_release(released)
-                if send is not None:
-                    waiter.answered = True
-                    sends.append(send)
-            except Exception:  # never stop a release over one answer
-                log.exception("answering a waiter at the release failed")
-        if sends:
-            self.metrics.pull_bytes.inc(len(sends) * len(released.view))  # counted before they are sent
-        for send in sends:
-            try:
-                send()
-            except Exception:
-                log.exception("answering a waiter at the release failed")
-        event, self._release_event = self._release_event, asyncio.Event()
-        event.set()
 
     # -------------------------------------------------------------------- pushes
     async def push(self, header: pb.PushHeader, data: AsyncIterator[bytes]) -> Ack:
@@ -406,7 +352,7 @@ class ParameterServerCore:
             self.model.initialize(split(specs, payload))
         self.round.opened = time.monotonic()
         self.metrics.model_version.set(self.model.version)
-        self._announce_release()
+        self.releases.announce()
         log.info("initial weights from %s: %d tensors, %d bytes", header.worker_id, len(specs), self.model.nbytes)
         return self._ack(0)
 
@@ -573,7 +519,7 @@ class ParameterServerCore:
                 listener(record)
             except Exception:  # a broken listener must not stop training
                 log.exception("round listener failed")
-        self._announce_release()
+        self.releases.announce()
         if post is not None:
             task = asyncio.ensure_future(asyncio.to_thread(_after_release, post, self.model.version))
             self._background.add(task)

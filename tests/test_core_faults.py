@@ -340,10 +340,10 @@ def test_answers_written_at_the_release_are_the_pulls_own_and_counted_once():
 
         tasks = [asyncio.ensure_future(pull(direct, "w0")), asyncio.ensure_future(pull(blocked, "w1"))]
         for _ in range(1000):  # loop passes until both wait at the barrier (no timing involved)
-            if len(core._waiters) == 2:
+            if core.releases.answering == 2:
                 break
             await asyncio.sleep(0)
-        assert len(core._waiters) == 2, "the session pulls do not wait with an answer for the release"
+        assert core.releases.answering == 2, "the session pulls do not wait with an answer for the release"
         g = {"a": np.ones(8, np.float32)}
         for i in range(2):
             await core.push(header(f"w{i}", 0, g), chunks(g))
