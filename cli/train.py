@@ -284,6 +284,9 @@ class Run:
         # server's start-up, and each waits for the address on its standard input
         # (`rlps worker --server -`). The flags were checked without torch (`check`).
         self._start_workers()
+        server = None
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.getsignal(signal.SIGTERM) if main else None
         try:
             from rlps.server.app import ServerHandle
 
@@ -299,18 +302,16 @@ class Run:
             self.core = server.core
             server.call(lambda: server.core.listeners.append(self.on_round))
             # SIGTERM (a scheduler, `rlps experiment`) stops the run like Ctrl-C: workers leave, results are written.
-            main = threading.current_thread() is threading.main_thread()
-            previous = signal.signal(signal.SIGTERM, lambda *_: self._finish("terminated (SIGTERM)")) if main else None
-            try:
-                self._send_address(server.address)
-                self._wait()
-            finally:
-                if main:
-                    signal.signal(signal.SIGTERM, previous)
-                self._stop_workers()
-                server.stop()
+            if main:
+                signal.signal(signal.SIGTERM, lambda *_: self._finish("terminated (SIGTERM)"))
+            self._send_address(server.address)
+            self._wait()
         finally:
-            self._stop_workers()  # the server did not start: the workers read end-of-file and exit
+            if main and previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+            self._stop_workers()  # before the server stops, so that they leave; without a server they read EOF
+            if server is not None:
+                server.stop()
         return self._write_results(server)
 
     def _start_workers(self) -> None:

@@ -116,16 +116,21 @@ def _reason(e: grpc.RpcError) -> str:
         return ""
 
 
+def open_channel(target: str, tls: tuple[bytes | None, bytes | None, bytes | None],
+                 options: list[tuple[str, int]] | None = None) -> grpc.Channel:
+    """A channel to ``target``: TLS when ``tls`` (root, key, chain) names certificates."""
+    root, key, chain = tls
+    if root or chain:
+        return grpc.secure_channel(target, grpc.ssl_channel_credentials(root, key, chain), options=options)
+    return grpc.insecure_channel(target, options=options)
+
+
 def wait_for_server(target: str, seconds: float, root_certificates: bytes | None = None,
                     private_key: bytes | None = None, certificate_chain: bytes | None = None) -> None:
     """Wait up to ``seconds`` for a connection to the server at ``target`` (TLS when
     certificates are given), else raise Unavailable: a wrong address fails in seconds
     instead of after a client's full retry schedule."""
-    if root_certificates or certificate_chain:
-        creds = grpc.ssl_channel_credentials(root_certificates, private_key, certificate_chain)
-        channel = grpc.secure_channel(target, creds)
-    else:
-        channel = grpc.insecure_channel(target)
+    channel = open_channel(target, (root_certificates, private_key, certificate_chain))
     try:
         grpc.channel_ready_future(channel).result(timeout=seconds)
     except grpc.FutureTimeoutError:
@@ -219,12 +224,7 @@ class ParameterServerClient:
         self._drop_session()
         if self._channel is not None:
             self._channel.close()
-        root, key, chain = self._tls
-        if root or chain:
-            creds = grpc.ssl_channel_credentials(root, key, chain)
-            self._channel = grpc.secure_channel(self.target, creds, options=CLIENT_OPTIONS)
-        else:
-            self._channel = grpc.insecure_channel(self.target, options=CLIENT_OPTIONS)
+        self._channel = open_channel(self.target, self._tls, CLIENT_OPTIONS)
         self._stub = pb_grpc.ParameterServerStub(self._channel)
         # The two streaming calls use the fast chunk codec (wire-compatible, fewer copies).
         self._push = self._channel.stream_unary(
