@@ -43,10 +43,12 @@ system-packages: $(SYSTEM_STAMP)
 train: $(STAMP)
 	$(BIN)/rlps train $(TRAIN_ARGS)
 
-# Lint first (pyflakes and import order on the package, seconds), then the tests.
+# Lint first (pyflakes and import order on the package, seconds; types of the client and the
+# server, [tool.mypy] in pyproject.toml), then the tests.
 LINTED := proto/rlps server cli worker experiments
 test: $(STAMP) $(SYSTEM_STAMP)
 	$(BIN)/ruff check $(LINTED)
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 # Subsets of `make test`:

@@ -706,11 +706,11 @@ class Harness:
         """Run a client call; if the client fell back from shared memory on the way (a Join
         under its name without the probe, from join_odd, took the path away), the server
         counted a refusal that the client answered itself: up to one such reason more."""
-        before = c._shm_ok
+        before = c.uses_shm
         try:
             return call()
         finally:
-            if before and not c._shm_ok:
+            if before and not c.uses_shm:
                 with self._lock:
                     self.maybe_rejects["shm_not_negotiated"] += 1
                     self.maybe_rejects["shm_unavailable"] += 1

@@ -109,8 +109,9 @@ def _worker_process(address: str, proc_index: int, n: int, params: int, churn: b
     import numpy as np
 
     from rlps import channel
+    from rlps.framing import chunk_data, chunk_decoder, encode_chunk
     from rlps.v1 import parameter_server_pb2 as pb
-    from rlps.wire import chunk_data, chunk_decoder, encode_chunk, iter_chunks
+    from rlps.wire import iter_chunks
 
     spec = pb.TensorSpec(name="w", dtype=pb.FLOAT32, shape=[params])
     grad = np.full(params, 1e-3, np.float32)

@@ -63,7 +63,8 @@ def classify(e: BaseException, args: argparse.Namespace | None) -> tuple[int, st
     return None
 
 
-def _build(argv: list[str], name: str | None) -> tuple[argparse.ArgumentParser, Any]:
+def build_parser(argv: list[str], name: str | None) -> tuple[argparse.ArgumentParser, Any]:
+    """The `rlps` parser with the flags of command `name` (only its module is imported), and that module."""
     parser = Parser(prog="rlps", description="rlps: a parameter server for distributed RL")
     parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -80,8 +81,14 @@ def _build(argv: list[str], name: str | None) -> tuple[argparse.ArgumentParser, 
     return parser, mod
 
 
+def command_actions(parser: argparse.ArgumentParser, name: str) -> list[argparse.Action]:
+    """The flags of subcommand `name` of a build_parser() parser (argparse keeps them private)."""
+    sub = parser._subparsers._group_actions[0].choices[name]  # type: ignore[union-attr]
+    return list(sub._actions)
+
+
 def dispatch(argv: list[str], name: str | None, holder: dict[str, Any]) -> int:
-    parser, mod = _build(argv, name)
+    parser, mod = build_parser(argv, name)
     args = parser.parse_args(argv)
     holder["args"] = args
     if mod is None:

@@ -185,11 +185,11 @@ class Run:
         if self.evaluator is not None and r.env_steps >= self.next_eval:
             self._evaluate(r)
         if self.target is not None and self._reached(running):
-            self._finish(self._target_reason(running))
+            self.finish(self._target_reason(running))
         elif a.max_rounds and r.version >= a.max_rounds:
-            self._finish(f"round budget {a.max_rounds} used")
+            self.finish(f"round budget {a.max_rounds} used")
         elif a.max_env_steps and r.env_steps >= a.max_env_steps:
-            self._finish(f"env-step budget {a.max_env_steps} used")
+            self.finish(f"env-step budget {a.max_env_steps} used")
         if self.progress is not None:
             elapsed = time.monotonic() - self.t0
             self.progress.update(self.task, completed=self._fraction(r, elapsed), round=r.round, version=r.version,
@@ -256,7 +256,7 @@ class Run:
                  elapsed / a.max_seconds if a.max_seconds else 0.0]
         return min(1.0, max(parts)) * 1000
 
-    def _finish(self, reason: str) -> None:
+    def finish(self, reason: str) -> None:
         """Fix the verdict once: the round, running reward and time at which the run stopped."""
         if not self.stop.is_set():
             self.reason = reason
@@ -303,7 +303,7 @@ class Run:
             server.call(lambda: server.core.listeners.append(self.on_round))
             # SIGTERM (a scheduler, `rlps experiment`) stops the run like Ctrl-C: workers leave, results are written.
             if main:
-                signal.signal(signal.SIGTERM, lambda *_: self._finish("terminated (SIGTERM)"))
+                signal.signal(signal.SIGTERM, lambda *_: self.finish("terminated (SIGTERM)"))
             self._send_address(server.address)
             self._wait()
         finally:
@@ -312,7 +312,7 @@ class Run:
             self._stop_workers()  # before the server stops, so that they leave; without a server they read EOF
             if server is not None:
                 server.stop()
-        return self._write_results(server)
+        return self.write_results(server)
 
     def _start_workers(self) -> None:
         argv = worker_argv(self.args)
@@ -354,12 +354,12 @@ class Run:
         try:
             while not self.stop.wait(1.0 if not a.max_seconds else min(1.0, a.max_seconds)):
                 if a.max_seconds and time.monotonic() - self.t0 >= a.max_seconds:
-                    self._finish(f"time budget {a.max_seconds:g} s used")
+                    self.finish(f"time budget {a.max_seconds:g} s used")
                 dead = [p for p in self.procs if p.poll() is not None]
                 if len(dead) == len(self.procs):
-                    self._finish("every worker exited (see worker-*.log)")
+                    self.finish("every worker exited (see worker-*.log)")
         except KeyboardInterrupt:
-            self._finish("interrupted")
+            self.finish("interrupted")
         finally:
             if progress_cm is not None:
                 progress_cm.__exit__(None, None, None)
@@ -377,7 +377,7 @@ class Run:
                 p.stdin.close()
         stop_processes(self.procs, grace=15)
 
-    def _write_results(self, server: ServerHandle) -> int:
+    def write_results(self, server: ServerHandle) -> int:
         from rlps.server import checkpoint
 
         ckpt = checkpoint.latest(self.dir / "checkpoints")

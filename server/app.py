@@ -14,6 +14,7 @@ import logging
 import os
 import threading
 from pathlib import Path
+from typing import Any
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -86,8 +87,8 @@ class ParameterServer:
             self.core.listeners.append(self.tensorboard)
         self.server: grpc.aio.Server | None = None
         self.port = cfg.port
-        self.metrics_port = None
-        self._metrics_http = None
+        self.metrics_port: int | None = None
+        self._metrics_http: Any = None
         self.socket_sessions: SocketSessions | None = None
 
     async def start(self) -> None:
@@ -114,19 +115,19 @@ class ParameterServer:
         local = self.core.shm and self.cfg.local_session
         tcp = self.cfg.tcp_session and creds is None
         if local or tcp:
-            self.socket_sessions = SocketSessions(servicer, calls, self.cfg.token,
-                                                  handshake_timeout=self.cfg.settings.header_timeout)
-        if local:
-            servicer.local_socket = await self.socket_sessions.start_unix()
-        if tcp:
-            servicer.session_port = await self.socket_sessions.start_tcp(self.cfg.host, self.cfg.session_port)
+            sessions = self.socket_sessions = SocketSessions(servicer, calls, self.cfg.token,
+                                                             handshake_timeout=self.cfg.settings.header_timeout)
+            if local:
+                servicer.local_socket = await sessions.start_unix()
+            if tcp:
+                servicer.session_port = await sessions.start_tcp(self.cfg.host, self.cfg.session_port)
         await server.start()
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         if self.cfg.metrics_port:
             port = 0 if self.cfg.metrics_port < 0 else self.cfg.metrics_port
-            self._metrics_http, _ = start_http_server(port, addr=self.cfg.host, registry=self.metrics.registry)
-            self.metrics_port = self._metrics_http.server_port
+            http, _ = start_http_server(port, addr=self.cfg.host, registry=self.metrics.registry)
+            self._metrics_http, self.metrics_port = http, http.server_port
         self.server = server
         log.info("rlps server on %s (rule %s, barrier %d)", address, self.cfg.settings.aggregator,
                  self.cfg.settings.barrier_size)
@@ -182,13 +183,18 @@ class ServerHandle:
         return self
 
     @property
+    def running(self) -> ParameterServer:
+        assert self.server is not None, "start() first"
+        return self.server
+
+    @property
     def core(self) -> ParameterServerCore:
-        return self.server.core
+        return self.running.core
 
     @property
     def address(self) -> str:
         host = "localhost" if self.cfg.host in ("0.0.0.0", "::", "") else self.cfg.host
-        return f"{host}:{self.server.port}"
+        return f"{host}:{self.running.port}"
 
     def call(self, fn, *args):
         """Run fn(*args) on the server's loop (thread-safe access to the core)."""

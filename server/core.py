@@ -1,34 +1,15 @@
-"""The transport-free core of the parameter server: membership, the open round, folding
-pushes into running sums, the close (rule, step) and releasing versions.
+"""The transport-free core of the parameter server: the run's state and the steps every push takes.
 
-The gRPC servicer is a thin layer over this class; tests drive it directly
-with asyncio. Everything runs on one event loop, so state changes between two
-`await`s are atomic; the heavy numeric work (merge, optimizer step) runs in a
-thread so that health checks and metrics stay responsive.
+The gRPC servicer is a thin layer over this class; tests drive it directly with asyncio.
+Everything runs on one event loop, so state changes between two `await`s are atomic; the
+heavy numeric work runs in a thread so that health checks and metrics stay responsive.
 
-The synchronous round (one per version):
-  * A round opens when version v is released. Pushes for v are accepted from
-    joined workers; each push first sends its header, then waits for its *turn*
-    (all active workers with a lower index have been folded), then streams its
-    bytes into a staging buffer, is validated and folded into the sums. Folding
-    in worker-index order makes the float sums, hence the weights, identical for
-    the same seed and worker count (bit-for-bit reproducible), while the server
-    holds one staging buffer however many workers push: the others wait in
-    their own gRPC flow-control windows.
-  * The round closes when every active worker has been folded (until
-    `barrier_size` workers have joined, also at least that many), or once
-    `barrier_timeout` has passed since the round's first push and at least
-    `min_workers` pushes are in: the active workers that did not push are
-    dropped (not waited for again until they push or join again).
-  * The last arrival freezes the round and schedules its close as a task of its
-    own (so a cancelled handler cannot interrupt it): merge (rule), optimizer
-    step, release of v + 1, and every waiting pull wakes. Pushes are
-    acknowledged once folded, not when the round closes.
-
-How pushes become rounds is the policy's (policy.py): the synchronous barrier above, or
-the asynchronous apply (`--mode async`), where every accepted push is a one-push round
-closed through the same `_close`. A push's bytes reach the fold through intake.py, its
-tensors are checked by layout.py.
+One round: a push passes its checks here (its worker, its kind, its tensors: layout.py),
+and the policy (policy.py: the synchronous barrier, or the asynchronous apply) takes it into
+the open round. Its bytes come in through intake.py (a staging buffer, shared memory, or
+inline); when its turn comes it is folded into the round's sums (fold.py). The last fold
+schedules the close (close.py: rule, optimizer step, record), and the release wakes every
+waiting pull (release.py). Membership and the round's records are in round.py.
 """
 
 from __future__ import annotations
@@ -37,34 +18,25 @@ import asyncio
 import logging
 import math
 import time
-from dataclasses import dataclass, field
 from typing import Any, AsyncIterator, Awaitable, Callable, Sequence
-
-import numpy as np
 
 from rlps import shm
 from rlps.server import errors
-from rlps.server.intake import InlinePayload, Staging, expect_no_data, norm_in_check, receive, segment_of, validate
+from rlps.server.buffer import BufferTooLarge, RoundBuffer
+from rlps.server.close import RoundCloser
+from rlps.server.fold import Folder
+from rlps.server.intake import InlinePayload, Staging, expect_no_data, receive, segment_of, validate
 from rlps.server.layout import PushLayouts, check_fits, diff, parse_specs
 from rlps.server.metrics import ServerMetrics
-from rlps.server.model import Model, torch_threads
+from rlps.server.model import Model
 from rlps.server.policy import AsyncApply, Policy, SyncBarrier
-from rlps.server.records import (
-    Ack,
-    Joined,
-    RoundRecord,
-    Status,
-    WorkerStatus,
-    WorkerWeight,
-    check_metrics,
-    mean_metrics,
-)
+from rlps.server.records import Ack, Joined, RoundRecord, Status, WorkerStatus, WorkerWeight, check_metrics
 from rlps.server.release import AtRelease, Releases
 from rlps.server.released import Released
-from rlps.server.rules import Robust, Update, make_rule
+from rlps.server.round import Arrival, Member, Round
+from rlps.server.rules import Update, make_rule
 from rlps.server.settings import Settings
-from rlps.server.sums import BufferTooLarge, RoundBuffer, RoundSums, Run, clip_scale, push_norm
-from rlps.tuning import INLINE_BYTES, ONE_THREAD_STEP_BYTES
+from rlps.server.sums import RoundSums
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec, split
 
@@ -72,78 +44,6 @@ log = logging.getLogger("rlps.server")
 
 _KINDS = {"gradient": pb.GRADIENT, "parameters": pb.PARAMETERS}
 _KNOWN_KINDS = frozenset(pb.UpdateKind.values())
-
-
-@dataclass
-class Member:
-    worker_id: str
-    index: int
-    name: str
-    active: bool = True
-    last_version: int | None = None  # last version whose push was accepted
-    last_push_at: float | None = None  # monotonic time of that push
-    pushes: int = 0
-    times_dropped: int = 0
-    #: Same-host shared memory was negotiated at Join; the segments it pushes from.
-    shm: bool = False
-    segments: shm.Attached = field(default_factory=lambda: shm.Attached(limit=2))
-    #: async mode: the answer to its last applied push (repeated, as a duplicate, to a retry).
-    last_ack: Ack | None = None
-
-
-@dataclass
-class Arrival:
-    """One push in the open round."""
-
-    member: Member
-    update: Update
-    score: float
-    env_steps: int
-    done: asyncio.Future
-    #: The push's diagnostics (PushHeader.metrics), for the round log and TensorBoard.
-    metrics: dict[str, float] = field(default_factory=dict)
-    folded: bool = False
-    lag: float = 0.0
-    #: L2 norm of the pushed PARAMETER values (before clipping), whether it was clipped,
-    #: and its row in a RoundBuffer (buffered rules).
-    norm: float = 0.0
-    clipped: bool = False
-    row: int = -1
-    #: Set when this push may fold (every lower active worker is in), or when the push
-    #: before it folded this one with its own (`folded` is then already true).
-    turn: asyncio.Event = field(default_factory=asyncio.Event)
-    #: Once its bytes are in and it waits for its turn: what the fold needs (its specs, its
-    #: payload, whether that is a shared-memory segment still to be checked, its staging
-    #: buffer), so that the push whose turn comes first can fold it too.
-    ready: tuple[list[Spec], memoryview, bool, bytearray | None] | None = None
-    #: Resolved when a staging buffer is granted to a waiting push.
-    stage: asyncio.Future | None = None
-    staged: bool = False
-    #: async mode: latest version minus the pushed one, when the push was applied.
-    staleness: int = 0
-
-    def set_norm(self, norm: float | None) -> None:
-        """The push's norm, when its check measured it (None: its fold will)."""
-        if norm is not None:
-            self.norm = norm
-
-
-@dataclass
-class Round:
-    """The open round: replaced whole when it closes, so nothing is reset by hand."""
-
-    opened: float
-    arrivals: dict[str, Arrival] = field(default_factory=dict)
-    timer: asyncio.TimerHandle | None = None
-    timed_out: bool = False
-    #: Frozen: the close is scheduled and no new push is taken.
-    closing: bool = False
-    #: The version this round closes from: the latest released one until its step is done.
-    closes_from: int = 0
-    dropped: list[str] = field(default_factory=list)
-    first_push: float | None = None
-    #: The scheduled close (async pushes wait for it before they answer).
-    close_task: asyncio.Future | None = None
 
 
 class ParameterServerCore:
@@ -160,11 +60,11 @@ class ParameterServerCore:
         self.metrics = metrics or ServerMetrics()
         self.members: dict[str, Member] = {}
         self._names: dict[str, Member] = {}
-        self.sums: RoundSums | RoundBuffer | None = None
+        self.folder = Folder(self.clip_norm, self.metrics, lambda: self.model.nbytes)
+        self.closer = RoundCloser(self)
         self.staging = Staging(self._may_fold)
         self._initial_lock = asyncio.Lock()
         self._layouts = PushLayouts([])  # the run's layout (none yet: every tensor is unknown)
-        self._plans: dict[tuple, list] = {}
         self.releases = Releases(self._released_for, lambda: self.model.released, self.metrics)
         self._start = time.monotonic()
         self.round = Round(opened=self._start)
@@ -174,7 +74,6 @@ class ParameterServerCore:
         self.counters_after_step = (0, 0)
         self.last_round: list[WorkerWeight] = []
         self.last_round_metrics: dict[str, float] = {}
-        self._robust: tuple[np.ndarray, np.ndarray] | None = None
         self.listeners: list[Callable[[RoundRecord], None]] = []
         #: Called in the closing thread after each step; may return a callable
         #: to run afterwards off the event loop (used for checkpoints).
@@ -186,6 +85,11 @@ class ParameterServerCore:
     @property
     def version(self) -> int:
         return self.model.version
+
+    @property
+    def sums(self) -> RoundSums | RoundBuffer | None:
+        """The open round's sums (or buffer), the folder's."""
+        return self.folder.sums
 
     # --------------------------------------------------------------- membership
     def join(self, name: str, tensors: Sequence[pb.TensorSpec], shm_probe: pb.ShmRef | None = None,
@@ -280,7 +184,8 @@ class ParameterServerCore:
         member.last_version = version
         member.pushes += 1
         self.staging.give_back(arrival, buffer)
-        self._observe_push(arrival)
+        self.metrics.observe_push(arrival.lag, arrival.update.reward, arrival.update.loss, arrival.norm,
+                                  arrival.clipped)
 
     def _arrival(self, member: Member, header: pb.PushHeader, metrics: dict[str, float]) -> Arrival:
         update = Update(header.reward, header.loss, header.num_samples)
@@ -299,14 +204,14 @@ class ParameterServerCore:
                 await expect_no_data(data)
                 arrival.ready = (specs, segment, True, None)
                 await self._wait(arrival.turn)
-                work = (self._validate_and_fold, specs, segment, arrival)
+                work = (self.folder.validate_and_fold, specs, segment, arrival)
             else:
                 buffer = None if isinstance(data, InlinePayload) else await self.staging.take(arrival)
                 payload = await receive(specs, data, header.total_bytes, buffer)
-                arrival.set_norm(await self._checked(specs, payload, self._runs(specs)))
+                arrival.set_norm(await self.folder.checked(specs, payload, self.folder.runs(specs)))
                 arrival.ready = (specs, payload, False, buffer)
                 await self._wait(arrival.turn)
-                work = (self._fold, specs, payload, arrival)
+                work = (self.folder.fold, specs, payload, arrival)
             if then is not None:
                 await then()
         except BaseException:
@@ -330,23 +235,23 @@ class ParameterServerCore:
         if header.version != 0:
             raise errors.InvalidUpdate("an INITIAL push must carry version 0", "invalid")
         if self.model.initialized:
-            return self._ack(self.model.version, duplicate=True)
+            return Ack.of(self.model.version, duplicate=True)
         # Without a layout yet (no Join named tensors) this proposal's specs become it,
         # but only once the proposal itself is complete and valid.
         specs = (self._push_specs(header.tensors) if self.model.specs is not None
                  else parse_specs(header.tensors))
         async with self._initial_lock:
             if self.model.initialized:  # another proposal won while we waited
-                return self._ack(self.model.version, duplicate=True)
+                return Ack.of(self.model.version, duplicate=True)
             if header.HasField("shm"):
                 payload = segment_of(self._member(header.worker_id), header, specs)
                 await expect_no_data(data)
                 validate(specs, payload)
-                self._count_shm_push(specs)
+                self.folder.count_shm_push(specs)
             else:
                 buffer = bytearray(sum(s.nbytes for s in specs))
                 payload = await receive(specs, data, header.total_bytes, buffer)
-                await self._checked(specs, payload)
+                await self.folder.checked(specs, payload)
             if self.model.specs is None:
                 self.set_layout(specs)
             self.model.initialize(split(specs, payload))
@@ -354,62 +259,7 @@ class ParameterServerCore:
         self.metrics.model_version.set(self.model.version)
         self.releases.announce()
         log.info("initial weights from %s: %d tensors, %d bytes", header.worker_id, len(specs), self.model.nbytes)
-        return self._ack(0)
-
-    def _ack(self, version: int, duplicate: bool = False) -> Ack:
-        return Ack(round=version, next_version=version + 1, duplicate=duplicate)
-
-    # ------------------------------------------------------------- data path
-    async def _checked(self, specs: list[Spec], payload: memoryview, runs: list[Run] | None = None) -> float | None:
-        """Validate a streamed payload (`intake.validate`) and count its bytes."""
-        norm = await self._offload(validate, specs, payload, runs)
-        self.metrics.push_bytes.inc(len(payload))
-        return norm
-
-    def _runs(self, specs: list[Spec]) -> list[Run]:
-        """The fold's plan of a push with these specs (cached: specs lists are kept by
-        PushLayouts or built anew)."""
-        runs = self._plans.get(id(specs))
-        if runs is None or runs[0] is not specs:
-            runs = self._plans[id(specs)] = (specs, self.sums.plan(specs))
-            if len(self._plans) > 32:
-                self._plans.pop(next(iter(self._plans)))
-        return runs[1]
-
-    def _fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
-        """Fold one validated push (its norm was measured by the check), with --clip-norm
-        first measured exactly and scaled down to the bound when above it."""
-        runs = self._runs(specs)
-        scale = None
-        if self.clip_norm is not None:
-            arrival.norm = push_norm(payload, runs)
-            scale = clip_scale(arrival.norm, self.clip_norm)
-            arrival.clipped = scale is not None
-        measure = scale is None and self.clip_norm is None and not norm_in_check(memoryview(payload).nbytes)
-        try:
-            out = self.sums.fold_payload(payload, runs, arrival.score, scale, measure=measure)
-        except BufferTooLarge as e:  # more pushes than the buffer may hold: refuse this one
-            raise errors.InvalidUpdate(str(e), "buffer_full") from None
-        if isinstance(self.sums, RoundBuffer):
-            arrival.row, out = out
-        if out is not None:
-            arrival.norm = out
-
-    def _validate_and_fold(self, specs: list[Spec], payload: memoryview, arrival: Arrival) -> None:
-        arrival.set_norm(validate(specs, payload, self._runs(specs)))
-        self._fold(specs, payload, arrival)
-        self._count_shm_push(specs)
-
-    def _count_shm_push(self, specs: list[Spec]) -> None:
-        nbytes = sum(s.nbytes for s in specs)
-        self.metrics.push_bytes.inc(nbytes)
-        self.metrics.shm_bytes.labels("push").inc(nbytes)
-
-    async def _offload(self, fn, *args):
-        """Run numeric work inline for small models (a thread hop costs more), else in a thread."""
-        if self.model.nbytes < INLINE_BYTES:
-            return fn(*args)
-        return await asyncio.to_thread(fn, *args)
+        return Ack.of(0)
 
     # ------------------------------------------------------------------- barrier
     @staticmethod
@@ -462,127 +312,9 @@ class ParameterServerCore:
         """Schedule the close of a ready round; from now on the round takes no new pushes."""
         if self._ready_to_close():
             self.round.closing, self.round.closes_from = True, self.model.version
-            task = self.round.close_task = asyncio.ensure_future(self._close())
+            task = self.round.close_task = asyncio.ensure_future(self.closer.close())
             self._background.add(task)
             task.add_done_callback(self._background.discard)
-
-    async def _close(self) -> None:
-        """Merge, step, release, and wake every waiter (scheduled by the last arrival)."""
-        if self.round.timer is not None:
-            self.round.timer.cancel()
-        if self.round.timed_out:  # quorum is in: whoever sent nothing is a straggler
-            self._drop_stragglers_if_due()
-        arrivals = sorted(self.round.arrivals.values(), key=lambda a: a.member.index)
-        scores = [a.score for a in arrivals]
-        alpha, beta = self.rule.coefficients(self.policy.weighed(scores), self.h)
-        weights = [alpha * s + beta for s in scores]  # as NumPy's float64 would compute each
-        # A buffered rule's (effective weights, discarded fractions), set by _step.
-        self._robust = None
-        round_steps = sum(a.env_steps for a in arrivals)
-        # What a checkpoint written during the step must record (the counters move at release).
-        self.counters_after_step = (self.rounds_completed + 1, self.env_steps + round_steps)
-        t0 = time.monotonic()
-        version = self.model.version
-        post = None
-        try:
-            post = await self._offload(self._step, alpha, beta, arrivals)
-        except Exception:  # never wedge the barrier: release the next version with the weights as they are
-            log.exception("round %d: merge or step failed; releasing version %d without this update",
-                          version, version + 1)
-            self.metrics.rejected.labels("step_failed").inc()
-            self.model.version = version + 1
-            self.model.release()
-        now = time.monotonic()
-        self.metrics.optimizer_step.observe(now - t0)
-        discarded = [0.0] * len(arrivals)
-        if self._robust is not None:
-            weights, discarded = self._robust
-        record = self._record(arrivals, weights, discarded, now, round_steps)
-        self.metrics.discarded_pushes.inc(len(record.discarded))
-        self.metrics.barrier_wait.observe(now - (self.round.first_push or now))
-        self.metrics.round_duration.observe(now - self.round.opened)
-        self.metrics.rounds.inc()
-        if self.round.timed_out:
-            self.metrics.barrier_timeouts.inc()
-        self.metrics.model_version.set(self.model.version)
-        self.metrics.round_reward.set(record.reward_mean)
-        for w in weights:
-            self.metrics.aggregation_weight.observe(float(w))
-        # Open the next round.
-        self.round = Round(opened=now)
-        self.sums.reset()
-        self.rounds_completed, self.env_steps = self.counters_after_step
-        self._update_active_gauge()
-        # The listeners (round log, TensorBoard) have the round before any worker has its answer.
-        for listener in self.listeners:
-            try:
-                listener(record)
-            except Exception:  # a broken listener must not stop training
-                log.exception("round listener failed")
-        self.releases.announce()
-        if post is not None:
-            task = asyncio.ensure_future(asyncio.to_thread(_after_release, post, self.model.version))
-            self._background.add(task)
-            task.add_done_callback(self._background.discard)
-
-    def _step(self, alpha: float, beta: float, arrivals: list[Arrival]):
-        update, finite = None, False
-        if isinstance(self.rule, Robust):
-            self._robust = self.rule.merge(self.sums, [a.row for a in arrivals], self.model.update_buffers)
-        else:
-            buffers = self.model.update_buffers
-            update = self.sums.merged_views(alpha, beta, {n: b.dtype for n, b in buffers.items()})
-            if update is None:
-                self.sums.merged_into(alpha, beta, buffers)
-            # Every push was finite; their norms bound the merge, which then needs no check of its own.
-            finite = self.sums.merge_bound(alpha, beta, [a.score for a in arrivals],
-                                           [a.norm for a in arrivals]) < self.model.update_limit
-        with torch_threads(1 if self.model.nbytes < ONE_THREAD_STEP_BYTES else None):
-            self.model.step(self.sums.statistics(), self.kind, update, finite)
-        self.model.release()
-        if self.after_step is None:
-            return None
-        try:
-            return self.after_step(self)
-        except Exception:  # the step is done: say so, and go on without this checkpoint
-            log.exception("version %d: the update was applied and released, but its checkpoint could not "
-                          "be prepared; the latest checkpoint on disk is older", self.model.version)
-            return None
-
-    def _record(self, arrivals: list[Arrival], weights: Sequence[float], discarded: Sequence[float], now: float,
-                round_steps: int) -> RoundRecord:
-        self.last_round = [
-            WorkerWeight(worker_id=a.member.worker_id, worker_index=a.member.index, weight=float(w),
-                         reward=a.update.reward, loss=a.update.loss, num_samples=a.update.num_samples)
-            for a, w in zip(arrivals, weights)]
-        self.last_round_metrics = mean_metrics([a.metrics for a in arrivals])
-        workers = [{"id": a.member.worker_id, "index": a.member.index, "reward": a.update.reward,
-                    "loss": a.update.loss, "weight": float(w), "samples": a.update.num_samples,
-                    "env_steps": a.env_steps, "lag": a.lag, "metrics": a.metrics, "norm": a.norm,
-                    "clipped": a.clipped, "discarded": float(d)}
-                   for a, w, d in zip(arrivals, weights, discarded)]
-        if self.policy.asynchronous:
-            for entry, a in zip(workers, arrivals):
-                entry["staleness"] = a.staleness
-        return RoundRecord(
-            round=self.model.version - 1, version=self.model.version, time=now - self._start, wall=time.time(),
-            env_steps=self.counters_after_step[1], round_env_steps=round_steps,
-            reward_mean=_mean([a.update.reward for a in arrivals]),
-            loss_mean=_mean([a.update.loss for a in arrivals]), aggregator=self.rule.name,
-            workers=workers,
-            dropped=list(self.round.dropped), timed_out=self.round.timed_out,
-            clipped=[a.member.worker_id for a in arrivals if a.clipped],
-            discarded=[a.member.worker_id for a, d in zip(arrivals, discarded) if d >= 1.0],
-            duration=now - (self.round.first_push or now), round_seconds=now - self.round.opened,
-            metrics=dict(self.last_round_metrics))
-
-    def _observe_push(self, a: Arrival) -> None:
-        self.metrics.straggler_lag.observe(a.lag)
-        self.metrics.worker_reward.observe(a.update.reward)
-        self.metrics.worker_loss.observe(a.update.loss)
-        self.metrics.push_norm.observe(a.norm)
-        if a.clipped:
-            self.metrics.clipped_pushes.inc()
 
     def _update_active_gauge(self) -> None:
         self.metrics.workers_active.set(sum(m.active for m in self.members.values()))
@@ -605,8 +337,7 @@ class ParameterServerCore:
                                        "layout_too_large") from None
         self.model.set_layout(specs)
         self._layouts = PushLayouts(specs)
-        self._plans: dict[tuple, list] = {}
-        self.sums = sums
+        self.folder.set_sums(sums)
         self.staging.resize(sum(s.nbytes for s in specs), self.settings.staging_bytes)
 
     def _push_specs(self, tensors: Sequence[pb.TensorSpec]) -> list[Spec]:
@@ -666,17 +397,3 @@ class ParameterServerCore:
         """Wait for background work (checkpoint writes) to finish."""
         if self._background:
             await asyncio.gather(*list(self._background), return_exceptions=True)
-
-
-def _mean(values: list[float]) -> float:
-    """The exactly rounded mean (math.fsum; a tenth of np.mean's cost on a round's few values)."""
-    return math.fsum(values) / len(values)
-
-
-def _after_release(job: Callable[[], None], version: int) -> None:
-    """Run a post-release job (a checkpoint write) and report its failure truthfully."""
-    try:
-        job()
-    except Exception:
-        log.exception("version %d: the update was applied and released, but writing its checkpoint failed; "
-                      "training goes on and the latest checkpoint on disk is older", version)

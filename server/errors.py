@@ -1,7 +1,7 @@
 """Refusals of the transport-free core: a reason and a message, nothing of gRPC.
 
 The core raises these and changes nothing when it does. The servicer maps each
-class to a gRPC status code (`rlps.server.servicer.STATUS`), sends the reason
+class to a gRPC status code (`rlps.server.messages.STATUS`), sends the reason
 as trailing metadata `rlps-reason`, and counts it in
 rlps_rejected_requests_total{reason}.
 """

@@ -23,13 +23,13 @@ import numpy as np
 
 from rlps import shm
 from rlps.server import errors
-from rlps.server.sums import Run, all_finite, as_numeric, checked_norm, plan
+from rlps.server.numeric import Run, all_finite, as_numeric, checked_norm, plan
 from rlps.tuning import NORM_IN_CHECK_BYTES
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import CHUNK_LIMIT, Spec, split
 
 if TYPE_CHECKING:
-    from rlps.server.core import Arrival, Member
+    from rlps.server.round import Arrival, Member
 
 
 class InlinePayload:
@@ -214,7 +214,7 @@ def _check_whole(got: int, total: int, declared: int) -> None:
         raise errors.InvalidUpdate(f"stream ended after {got} of {total} bytes", "wrong_length")
 
 
-def _lands_at(chunk: memoryview, view: memoryview, pos: int) -> bool:
+def _lands_at(chunk: object, view: memoryview, pos: int) -> bool:
     """`chunk` is the bytes of `view` at `pos` already (read there by a socket session)."""
     return (isinstance(chunk, memoryview) and chunk.obj is view.obj
             and np.frombuffer(chunk, np.uint8).ctypes.data == np.frombuffer(view, np.uint8).ctypes.data + pos)

@@ -17,8 +17,8 @@ from typing import AsyncIterator
 import grpc
 
 from rlps.server import errors
+from rlps.server.messages import SERVICE_PREFIX, status_of
 from rlps.server.metrics import CallMetrics
-from rlps.server.servicer import SERVICE_PREFIX, status_of
 
 
 def check_token(expected: bytes | None, got: str | None) -> errors.Refused | None:
@@ -48,17 +48,17 @@ class ServerInterceptor(grpc.aio.ServerInterceptor):
         kind = ("stream" if handler.request_streaming else "unary") + "_" + \
                ("stream" if handler.response_streaming else "unary")
         behaviour = getattr(handler, kind)
-        if handler.response_streaming:
-            async def wrapped(request, context):
-                async with observed(context):
-                    async for item in behaviour(request, context):
-                        yield item
-        else:
-            async def wrapped(request, context):
-                async with observed(context):
-                    return await behaviour(request, context)
+        async def streamed(request, context):
+            async with observed(context):
+                async for item in behaviour(request, context):
+                    yield item
+
+        async def answered(request, context):
+            async with observed(context):
+                return await behaviour(request, context)
+
         make = getattr(grpc, f"{kind}_rpc_method_handler")
-        return make(wrapped, request_deserializer=handler.request_deserializer,
+        return make(streamed if handler.response_streaming else answered, request_deserializer=handler.request_deserializer,
                     response_serializer=handler.response_serializer)
 
     def _authorize(self, metadata) -> errors.Refused | None:

@@ -90,6 +90,15 @@ class ServerMetrics:
         self.build = Info("rlps_build", "rlps build information.", registry=r)
         self.build.info({"version": rlps.__version__})
 
+    def observe_push(self, lag: float, reward: float, loss: float, norm: float, clipped: bool) -> None:
+        """One push folded into its round."""
+        self.straggler_lag.observe(lag)
+        self.worker_reward.observe(reward)
+        self.worker_loss.observe(loss)
+        self.push_norm.observe(norm)
+        if clipped:
+            self.clipped_pushes.inc()
+
 
 class CallMetrics:
     """rlps_grpc_requests_total{method,code}, its latency, and rejections by reason.

@@ -16,9 +16,9 @@ import torch
 from torch.optim.adam import adam as _adam
 from torch.optim.sgd import sgd as _sgd
 
+from rlps.server.numeric import all_finite
 from rlps.server.released import Released, ReleasedStore
 from rlps.server.settings import OPTIMIZERS
-from rlps.server.sums import all_finite
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
@@ -37,7 +37,7 @@ def wire_bytes(t: torch.Tensor) -> memoryview:
     t = t.detach().contiguous()
     if t.dtype == torch.bfloat16:
         t = t.view(torch.int16)
-    return memoryview(t.numpy()).cast("B")
+    return t.numpy().data.cast("B")
 
 
 class Model:
@@ -128,19 +128,19 @@ class Model:
             # Check everything before touching the model: each push was finite, but their
             # sum can still overflow the tensor's dtype (float16).
             if update is None:
-                update = {s.name: _as_dtype(self._update_tensors[s.name], t.dtype) for s, t in params}
+                merged = {s.name: _as_dtype(self._update_tensors[s.name], t.dtype) for s, t in params}
             else:
-                update = {s.name: _as_dtype(torch.from_numpy(update[s.name]), t.dtype) for s, t in params}
+                merged = {s.name: _as_dtype(torch.from_numpy(update[s.name]), t.dtype) for s, t in params}
             incs = {n: torch.from_numpy(np.asarray(v)).to(self.tensors[n].dtype).reshape(self.tensors[n].shape)
                     for n, v in statistics.items()}
-            bad = [n for n, u in (*(() if finite else update.items()), *incs.items()) if not _finite(u)]
+            bad = [n for n, u in (*(() if finite else merged.items()), *incs.items()) if not _finite(u)]
             if bad:
                 raise FloatingPointError(f"merged update of {', '.join(bad)} is not finite in its dtype")
             if kind == "gradient":
-                optimizer_step(self.optimizer, [update[s.name] for s, _ in params])
+                optimizer_step(self.optimizer, [merged[s.name] for s, _ in params])
             else:
                 for spec, t in params:
-                    t.copy_(update[spec.name])
+                    t.copy_(merged[spec.name])
             for name, inc in incs.items():
                 self.tensors[name].add_(inc)
         self.version += 1
@@ -167,7 +167,7 @@ def optimizer_step(optimizer: torch.optim.Optimizer, grads: Sequence[torch.Tenso
     (group,) = optimizer.param_groups
     params = group["params"]
     if type(optimizer) is torch.optim.Adam and not group["amsgrad"]:
-        states = [optimizer.state.get(p) for p in params]
+        states = [optimizer.state.get(p) or {} for p in params]
         if all(states):
             beta1, beta2 = group["betas"]
             exp_avgs, exp_avg_sqs = [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states]

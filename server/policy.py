@@ -34,7 +34,8 @@ from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 
 if TYPE_CHECKING:
-    from rlps.server.core import Arrival, Member, ParameterServerCore
+    from rlps.server.core import ParameterServerCore
+    from rlps.server.round import Arrival, Member
 
 
 class Policy:
@@ -82,7 +83,7 @@ class SyncBarrier(Policy):
         while (previous := core.round.arrivals.get(member.worker_id)) is not None and not previous.folded:
             await asyncio.shield(previous.done)
         if member.last_version == version:
-            return core._ack(version, duplicate=True)
+            return Ack.of(version, duplicate=True)
         if version != core.model.version or core.round.closing:
             if not member.active:
                 # A dropped straggler that pushes late is alive: wait for it again.
@@ -108,7 +109,7 @@ class SyncBarrier(Policy):
         core._wake_turns()
         work, buffer = await core._receive_push(arrival, header, data, specs, segment)
         if arrival.folded:  # folded with the pushes before it, in one pass: committed already
-            return core._ack(version)
+            return Ack.of(version)
         if core.model.nbytes < INLINE_BYTES:
             # Folded on the event loop: nothing in _commit suspends, so no cancel can land
             # midway, and this push waits for the release (released_version) before the close
@@ -126,9 +127,9 @@ class SyncBarrier(Policy):
         followers = self._followers(arrival)
         try:
             if followers:
-                followers = self._fold_together(arrival, followers)
+                followers = self.fold_together(arrival, followers)
             else:
-                await core._offload(*work)
+                await core.folder.offload(*work)
         except BaseException:
             core._abandon(arrival, buffer)
             raise
@@ -138,7 +139,7 @@ class SyncBarrier(Policy):
             a.turn.set()  # its handler answers it
         core._wake_turns()
         core._close_soon()
-        return core._ack(version)
+        return Ack.of(version)
 
     def _folded(self, arrival: "Arrival", buffer: bytearray | None, version: int) -> None:
         """A push is in the round's sums: count it, and answer its handler."""
@@ -147,14 +148,14 @@ class SyncBarrier(Policy):
 
     def _followers(self, arrival: "Arrival") -> list["Arrival"]:
         """The pushes whose turns come right after this one's and that are in already, when
-        they can fold with it in one pass (`_fold_together`): small models (folded on the
+        they can fold with it in one pass (`fold_together`): small models (folded on the
         event loop, so nothing can happen to them meanwhile), sums (not a buffered rule),
         no clipping, the same plan. In worker-index order, as the turns would go."""
         core = self.core
         if (core.model.nbytes >= INLINE_BYTES or core.clip_norm is not None
                 or not isinstance(core.sums, RoundSums) or arrival.ready is None):
             return []
-        runs, out = core._runs(arrival.ready[0]), []
+        runs, out = core.folder.runs(arrival.ready[0]), []
         # members are in index order (a member's index is its place): the ones after this push's
         for m in itertools.islice(core.members.values(), arrival.member.index + 1, None):
             if not m.active:
@@ -165,12 +166,12 @@ class SyncBarrier(Policy):
             # A push whose turn is set already is its own handler's to fold (an inactive
             # leader's turn can come with the next one's): taking it too would fold it twice.
             if (a is None or a.folded or a.ready is None or a.turn.is_set()
-                    or core._runs(a.ready[0]) is not runs):
+                    or core.folder.runs(a.ready[0]) is not runs):
                 break
             out.append(a)
         return out
 
-    def _fold_together(self, leader: "Arrival", followers: list["Arrival"]) -> list["Arrival"]:
+    def fold_together(self, leader: "Arrival", followers: list["Arrival"]) -> list["Arrival"]:
         """Check the shared-memory pushes among them, then fold the leader and the followers
         up to the first that fails its check with RoundSums.fold_many: the sums of folding
         them one by one, bit for bit. Returns the followers folded (one that failed is refused
@@ -181,16 +182,16 @@ class SyncBarrier(Policy):
             specs, payload, in_shm, _ = a.ready
             if in_shm:
                 try:
-                    a.set_norm(validate(specs, payload, core._runs(specs)))
+                    a.set_norm(validate(specs, payload, core.folder.runs(specs)))
                 except errors.Refused:
                     if a is leader:
                         raise
                     break
             group.append(a)
-        core.sums.fold_many([a.ready[1] for a in group], core._runs(leader.ready[0]), [a.score for a in group])
+        core.sums.fold_many([a.ready[1] for a in group], core.folder.runs(leader.ready[0]), [a.score for a in group])
         for a in group:
             if a.ready[2]:
-                core._count_shm_push(a.ready[0])
+                core.folder.count_shm_push(a.ready[0])
         core.metrics.folded_together.inc(len(group) - 1)
         return group[1:]
 
@@ -242,8 +243,9 @@ class AsyncApply(Policy):
         return list(self.window) if self.core.rule.scored else scores
 
     def forget(self, arrival: "Arrival") -> None:
-        if self.pending.get(arrival.member.worker_id) is arrival:
-            del self.pending[arrival.member.worker_id]
+        wid = arrival.member.worker_id
+        if self.pending.get(wid) is arrival:
+            del self.pending[wid]
 
     async def push(self, member: "Member", header: pb.PushHeader, data: AsyncIterator[bytes],
                    specs: list[Spec], metrics: dict[str, float]) -> Ack:
@@ -255,7 +257,7 @@ class AsyncApply(Policy):
         while (previous := self.pending.get(member.worker_id)) is not None:
             await asyncio.shield(previous.done)
         if member.last_version == version:
-            return replace(member.last_ack, duplicate=True) if member.last_ack else core._ack(version, True)
+            return replace(member.last_ack, duplicate=True) if member.last_ack else Ack.of(version, True)
         self._check_staleness(version, core.released)
         segment = segment_of(member, header, specs) if header.HasField("shm") else None
         arrival = core._arrival(member, header, metrics)
@@ -291,7 +293,7 @@ class AsyncApply(Policy):
                 arrival.staleness = core.model.version - version
                 core.round.arrivals[member.worker_id] = arrival
                 core.round.first_push = time.monotonic()
-                await core._offload(*work)
+                await core.folder.offload(*work)
             except BaseException:
                 core._abandon(arrival, buffer)
                 raise

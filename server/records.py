@@ -24,6 +24,11 @@ class Ack:
     next_version: int
     duplicate: bool = False
 
+    @staticmethod
+    def of(version: int, duplicate: bool = False) -> "Ack":
+        """The answer to a push for `version`: the round it closed in, and the next version."""
+        return Ack(round=version, next_version=version + 1, duplicate=duplicate)
+
 
 @dataclass(frozen=True)
 class Joined:

@@ -35,14 +35,18 @@ class _Buffer:
         self.holds = 0
 
     def begin(self) -> memoryview:
-        return self.shm.begin_write() if self.shm else memoryview(self._bytes)
+        return self.shm.begin_write() if self.shm else memoryview(self._plain())
 
     def end(self) -> int:
         return self.shm.end_write() if self.shm else 0
 
     @property
     def view(self) -> memoryview:
-        return self.shm.payload if self.shm else memoryview(self._bytes)
+        return self.shm.payload if self.shm else memoryview(self._plain())
+
+    def _plain(self) -> bytearray:
+        assert self._bytes is not None  # a slot without shared memory has its bytes
+        return self._bytes
 
     def close(self) -> None:
         if self.shm:

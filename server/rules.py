@@ -14,7 +14,7 @@ barrier or the servicer changes.
 The robust rules at the end of this file (coordinate-wise median, trimmed mean,
 Krum and multi-Krum) are not affine in one score: they need all k updates of a
 round at once. They set ``buffered = True`` and the server holds the round's
-updates in a ``sums.RoundBuffer`` (O(k * model) memory, bounded by
+updates in a ``buffer.RoundBuffer`` (O(k * model) memory, bounded by
 ``--max-buffer-bytes``) instead of the running sums; ``merge`` says how the
 buffered updates give the aggregate, the buffer does the blocked arithmetic.
 
@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Callable, ClassVar, Mapping, Sequence
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rlps.server.sums import RoundBuffer
+    from rlps.server.buffer import RoundBuffer
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class Rule(ABC):
     #: What the workers push: "gradient" (an optimizer step follows) or
     #: "parameters" (the merged tensors become the new weights).
     update_kind: ClassVar[str] = "gradient"
-    #: Not affine in one score: the round's updates are held whole (sums.RoundBuffer).
+    #: Not affine in one score: the round's updates are held whole (buffer.RoundBuffer).
     buffered: ClassVar[bool] = False
     #: Keyword options the rule takes from the server's settings (make_rule passes only these).
     options: ClassVar[tuple[str, ...]] = ()
@@ -72,7 +72,7 @@ class Rule(ABC):
         return alpha * np.asarray(scores, dtype=np.float64) + beta
 
 
-RULES: dict[str, Callable[..., Rule]] = {}
+RULES: dict[str, type[Rule]] = {}
 
 
 def register(name: str) -> Callable[[type[Rule]], type[Rule]]:
@@ -209,7 +209,7 @@ class FedAvg(Rule):
 
 # --------------------------------------------------------------------------- robust rules
 # Defences against workers that lie (finite but huge, or sign-flipped, gradients). Each
-# needs the round's k updates g_1..g_k at once, held by sums.RoundBuffer in worker-index
+# needs the round's k updates g_1..g_k at once, held by buffer.RoundBuffer in worker-index
 # order, and gives the aggregate g together with, per push, an effective weight (its
 # share of g averaged over coordinates; the weights sum to 1) and the fraction of
 # coordinates in which the rule left it out ("discarded", for the round log).

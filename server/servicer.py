@@ -12,24 +12,37 @@ from __future__ import annotations
 import asyncio
 import functools
 import time
-from dataclasses import asdict
 from typing import AsyncIterator, Callable, Protocol
 
 import grpc
 
+from rlps.framing import Encoded, chunk_data, chunk_decoder, encode_chunk
 from rlps.server import errors
 from rlps.server.core import ParameterServerCore
+from rlps.server.messages import (
+    Undecodable,
+    ack_proto,
+    decoded,
+    exchanged,
+    joined_proto,
+    pull_chunk,
+    session_decoder,
+    session_error,
+    status_of,
+    status_proto,
+    tolerant,
+    weights_message,
+)
 from rlps.server.metrics import CallMetrics
-from rlps.server.records import Ack, Joined, Status
 from rlps.server.released import Released
 from rlps.tuning import PULL_STREAMS
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT, Encoded, chunk_data, chunk_decoder, encode_chunk
+from rlps.wire import DEFAULT_CHUNK_BYTES, INLINE_LIMIT
 
 
 class DirectWriter(Protocol):
-    """A socket session's synchronous write side (server/socket_sessions.FrameReader)."""
+    """A socket session's synchronous write side (server/frames.FrameReader)."""
 
     def writable_now(self) -> bool:
         """True if an answer written now goes to the socket without waiting."""
@@ -65,92 +78,6 @@ class PushData:
         return chunk
 
 
-SERVICE_PREFIX = "/rlps.v1.ParameterServer/"
-
-#: The status code of each refusal of the core.
-STATUS: dict[type[errors.Refused], grpc.StatusCode] = {
-    errors.InvalidUpdate: grpc.StatusCode.INVALID_ARGUMENT,
-    errors.StaleVersion: grpc.StatusCode.FAILED_PRECONDITION,
-    errors.LayoutMismatch: grpc.StatusCode.FAILED_PRECONDITION,
-    errors.UnknownWorker: grpc.StatusCode.NOT_FOUND,
-    errors.StreamCut: grpc.StatusCode.CANCELLED,
-    errors.HeaderTimeout: grpc.StatusCode.DEADLINE_EXCEEDED,
-    errors.Unauthenticated: grpc.StatusCode.UNAUTHENTICATED,
-    errors.MessageTooLarge: grpc.StatusCode.RESOURCE_EXHAUSTED,
-}
-
-
-class Undecodable:
-    """A request message whose bytes do not parse. gRPC ends a call whose deserializer
-    raises with UNKNOWN, which the contract does not document; the deserializers of
-    `handlers` return this instead, and the method refuses it as INVALID_ARGUMENT
-    (reason `malformed`) like any other malformed request."""
-
-    __slots__ = ("error",)
-
-    def __init__(self, error: str):
-        self.error = error
-
-
-def _tolerant(decode):
-    """A request deserializer that returns Undecodable instead of raising."""
-    def parse(data: bytes):
-        try:
-            return decode(data)
-        except Exception as e:  # protobuf's DecodeError, and anything a corrupt message may raise
-            return Undecodable(f"{type(e).__name__}: {e}")
-
-    return parse
-
-
-def session_decoder():
-    """The Session stream's request deserializer (fast chunk codec, tolerant of bad bytes)."""
-    return _tolerant(chunk_decoder(pb.SessionRequest))
-
-
-def _decoded(msg):
-    """The request itself, or the refusal of one that did not parse."""
-    if isinstance(msg, Undecodable):
-        raise errors.InvalidUpdate(f"malformed message: {msg.error}", "malformed")
-    return msg
-
-
-def status_of(e: errors.Refused) -> grpc.StatusCode:
-    for cls in type(e).__mro__:
-        if cls in STATUS:
-            return STATUS[cls]
-    return grpc.StatusCode.INVALID_ARGUMENT
-
-
-# ---------------------------------------------------------------- core -> rlps.v1
-def ack_proto(a: Ack) -> pb.PushResponse:
-    return pb.PushResponse(round=a.round, next_version=a.next_version, duplicate=a.duplicate)
-
-
-def run_settings(core: ParameterServerCore) -> pb.RunSettings:
-    s = core.settings
-    return pb.RunSettings(
-        barrier_size=s.barrier_size, min_workers=s.min_workers, barrier_timeout_seconds=s.barrier_timeout,
-        aggregator=s.aggregator, h=core.h, update_kind=pb.UpdateKind.Value(core.kind.upper()),
-        optimizer=s.optimizer, learning_rate=s.lr, seed=s.seed, mode=s.mode)
-
-
-def joined_proto(j: Joined, core: ParameterServerCore) -> pb.JoinResponse:
-    return pb.JoinResponse(worker_id=j.worker_id, worker_index=j.worker_index, settings=run_settings(core),
-                           tensors=[t.to_proto() for t in j.tensors], needs_initial_weights=j.needs_initial_weights,
-                           version=j.version, shm=j.shm)
-
-
-def status_proto(st: Status, core: ParameterServerCore) -> pb.StatusResponse:
-    return pb.StatusResponse(
-        round=st.round, version=st.version, active_workers=st.active_workers, settings=run_settings(core),
-        workers=[pb.WorkerInfo(**asdict(w)) for w in st.workers],
-        last_round=[pb.WorkerWeight(**asdict(w)) for w in st.last_round], pushes_in_round=st.pushes_in_round,
-        initialized=st.initialized, rounds_completed=st.rounds_completed,
-        stragglers_dropped=st.stragglers_dropped, uptime_seconds=st.uptime_seconds,
-        last_round_metrics=st.last_round_metrics)
-
-
 class ParameterServerServicer(pb_grpc.ParameterServerServicer):
     def __init__(self, core: ParameterServerCore, calls: CallMetrics | None = None,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES):
@@ -170,7 +97,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
 
     # ------------------------------------------------------------------- calls
     async def Join(self, request: pb.JoinRequest, context) -> pb.JoinResponse:
-        request = _decoded(request)
+        request = decoded(request)
         joined = self.core.join(request.name, request.tensors,
                                 request.shm_probe if request.HasField("shm_probe") else None, request.shm_token)
         resp = joined_proto(joined, self.core)
@@ -180,12 +107,12 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         return resp
 
     async def Leave(self, request: pb.LeaveRequest, context) -> pb.LeaveResponse:
-        request = _decoded(request)
+        request = decoded(request)
         self.core.leave(request.worker_id)
         return pb.LeaveResponse()
 
     async def GetStatus(self, request: pb.StatusRequest, context) -> pb.StatusResponse:
-        _decoded(request)
+        decoded(request)
         return status_proto(self.core.status(), self.core)
 
     async def PushGradient(self, request_iterator: AsyncIterator[pb.PushChunk], context) -> pb.PushResponse:
@@ -198,7 +125,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         except StopAsyncIteration:
             raise errors.InvalidUpdate("empty push stream: the first message must be a PushHeader",
                                        "no_header") from None
-        first = _decoded(first)
+        first = decoded(first)
         if chunk_data(first) is not None or first.WhichOneof("payload") != "header":
             raise errors.InvalidUpdate("the first message of a push must be a PushHeader", "no_header")
 
@@ -221,15 +148,15 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             return None
         except asyncio.TimeoutError:
             raise errors.HeaderTimeout(f"push stalled: no data for {limit:g} s") from None
-        chunk = chunk_data(_decoded(msg))
+        chunk = chunk_data(decoded(msg))
         if chunk is None:
             raise errors.InvalidUpdate("a second header inside one push", "invalid")
         return chunk
 
     async def PullWeights(self, request: pb.PullRequest, context) -> AsyncIterator[pb.PullChunk]:
-        request = _decoded(request)
+        request = decoded(request)
         released = await self.core.released_version(request.min_version, request.worker_id)
-        async for item in self._weights(released, request, _pull_chunk, b"pull"):
+        async for item in self._weights(released, request, pull_chunk, b"pull"):
             yield item
 
     async def _weights(self, released: Released, request: pb.PullRequest, wrap, key: bytes) -> AsyncIterator:
@@ -295,7 +222,7 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
         A refused operation is answered with a SessionError and the stream goes on;
         a broken stream (a push cut off or stalled) raises, and the interceptor ends
         the call with the refusal's status. `direct`: a socket session's write side, for
-        answers written at the release itself (`_session_pull`)."""
+        answers written at the release itself (`session_pull`)."""
         stream = request_iterator.__aiter__()
         self.metrics.sessions_open.inc()
         try:
@@ -322,14 +249,14 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                     pull = pb.PullRequest(worker_id=header.worker_id, shm=True, inline=True,
                                           min_version=answer.ack.next_version if accepted else 0)
                     if accepted:
-                        wrap = functools.partial(_exchanged, answer.ack)
+                        wrap = functools.partial(exchanged, answer.ack)
                         key = b"exchanged" + answer.ack.SerializeToString()
                     else:
-                        wrap, key = _weights_message, b"weights"
-                    async for item in self._session_pull(pull, wrap, key, direct):
+                        wrap, key = weights_message, b"weights"
+                    async for item in self.session_pull(pull, wrap, key, direct):
                         yield item
                 elif kind == "pull":
-                    async for item in self._session_pull(msg.pull, direct=direct):
+                    async for item in self.session_pull(msg.pull, direct=direct):
                         yield item
                 else:
                     e = errors.InvalidUpdate("a session message must be push, pull or exchange", "invalid")
@@ -364,18 +291,19 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
             pass
         return answer
 
-    async def _session_pull(self, request: pb.PullRequest, wrap=None, key: bytes = b"weights",
+    async def session_pull(self, request: pb.PullRequest, wrap=None, key: bytes = b"weights",
                             direct: DirectWriter | None = None) -> AsyncIterator:
         """A pull inside a session. With `direct` (a socket session's), an answer that is one
         message (shared memory, inline) is written at the release itself, right after the
         answers of the workers that waited before this one, and nothing is yielded: the
         round's k answers go out back to back instead of one per waking task."""
         t0, code = time.monotonic(), grpc.StatusCode.OK
-        wrap = wrap or _weights_message
+        wrap = wrap or weights_message
         answered = False
 
         def at_release(released: Released) -> Callable[[], None] | None:
             nonlocal answered
+            assert direct is not None  # at_release is only given with a direct writer
             encoded, mode = self._header(released, request, wrap, key)
             if mode == "stream" or not direct.writable_now():
                 return None  # answered when this task wakes
@@ -402,22 +330,6 @@ class ParameterServerServicer(pb_grpc.ParameterServerServicer):
                 self.calls.count("PullWeights", code, t0)
 
 
-def _pull_chunk(header: pb.PullHeader) -> pb.PullChunk:
-    return pb.PullChunk(header=header)
-
-
-def _weights_message(header: pb.PullHeader) -> pb.SessionResponse:
-    return pb.SessionResponse(weights=header)
-
-
-def _exchanged(ack: pb.PushResponse, header: pb.PullHeader) -> pb.SessionResponse:
-    return pb.SessionResponse(exchanged=pb.Exchanged(ack=ack, weights=header))
-
-
-def session_error(e: errors.Refused) -> pb.SessionResponse:
-    return pb.SessionResponse(error=pb.SessionError(code=status_of(e).value[0], message=str(e), reason=e.reason))
-
-
 def add_to_server(servicer: ParameterServerServicer, server: grpc.aio.Server,
                   methods: dict | None = None) -> None:
     """Register the service (all of `handlers`, or the given subset of them)."""
@@ -430,23 +342,23 @@ def handlers(servicer: ParameterServerServicer) -> dict[str, grpc.RpcMethodHandl
     """The service's methods, with the fast chunk codec on the streaming calls.
 
     Wire-compatible with the generated code: the same method names and message
-    encodings, only fewer copies (rlps.wire.encode_chunk / chunk_decoder).
+    encodings, only fewer copies (rlps.framing.encode_chunk / chunk_decoder).
     """
     return {
         "Join": grpc.unary_unary_rpc_method_handler(
-            servicer.Join, request_deserializer=_tolerant(pb.JoinRequest.FromString),
+            servicer.Join, request_deserializer=tolerant(pb.JoinRequest.FromString),
             response_serializer=pb.JoinResponse.SerializeToString),
         "Leave": grpc.unary_unary_rpc_method_handler(
-            servicer.Leave, request_deserializer=_tolerant(pb.LeaveRequest.FromString),
+            servicer.Leave, request_deserializer=tolerant(pb.LeaveRequest.FromString),
             response_serializer=pb.LeaveResponse.SerializeToString),
         "GetStatus": grpc.unary_unary_rpc_method_handler(
-            servicer.GetStatus, request_deserializer=_tolerant(pb.StatusRequest.FromString),
+            servicer.GetStatus, request_deserializer=tolerant(pb.StatusRequest.FromString),
             response_serializer=pb.StatusResponse.SerializeToString),
         "PushGradient": grpc.stream_unary_rpc_method_handler(
-            servicer.PushGradient, request_deserializer=_tolerant(chunk_decoder(pb.PushChunk)),
+            servicer.PushGradient, request_deserializer=tolerant(chunk_decoder(pb.PushChunk)),
             response_serializer=pb.PushResponse.SerializeToString),
         "PullWeights": grpc.unary_stream_rpc_method_handler(
-            servicer.PullWeights, request_deserializer=_tolerant(pb.PullRequest.FromString),
+            servicer.PullWeights, request_deserializer=tolerant(pb.PullRequest.FromString),
             response_serializer=encode_chunk),
         "Session": grpc.stream_stream_rpc_method_handler(
             servicer.Session, request_deserializer=session_decoder(),

@@ -157,7 +157,7 @@ class Dockerd:
         stale = _our_dockerd_pid()
         if stale:
             log(f"stopping a dockerd left over from an earlier run (pid {stale})")
-            self._stop_pid(stale)
+            self.stop_pid(stale)
         cmd = [
             shutil.which("dockerd") or "dockerd",
             f"--data-root={STATE / 'data'}",
@@ -204,14 +204,14 @@ class Dockerd:
             return ""
 
     @staticmethod
-    def _stop_pid(pid: int, timeout: float = 30.0) -> None:
+    def stop_pid(pid: int, timeout: float = 30.0) -> None:
         stop_pids([pid], grace=timeout)
 
     def stop(self) -> None:
         if self.pid is None:
             return
         log(f"stopping dockerd pid {self.pid}")
-        self._stop_pid(self.pid)
+        self.stop_pid(self.pid)
         if self.proc is not None:
             try:
                 self.proc.wait(timeout=5)
@@ -429,7 +429,7 @@ def main(argv: list[str]) -> int:
     if what == "stop":
         pid = _our_dockerd_pid()
         if pid:
-            Dockerd._stop_pid(pid)
+            Dockerd.stop_pid(pid)
             log(f"stopped dockerd {pid}")
         return 0
     ensure_debian_tools()

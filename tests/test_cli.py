@@ -161,7 +161,7 @@ def test_debug_shows_the_traceback(argv):
 
 def test_debug_shows_the_traceback_of_an_unreachable_server():
     out = rlps("status", "--server", "127.0.0.1:1", "--debug")
-    assert out.returncode == 1 and "Traceback" in out.stderr and "RlpsClientError" in out.stderr
+    assert out.returncode == 1 and "Traceback" in out.stderr and "rlps.errors.Unavailable: UNAVAILABLE" in out.stderr
 
 
 # --------------------------------------------------------------------------- one source of flags
@@ -180,9 +180,9 @@ def test_flags_and_checks_import_no_torch(cmd):
     """Building a command's flags and checking them stays free of torch, so that `rlps train`
     starts its workers (whose imports take seconds) before it imports the server."""
     code = ("import sys\n"
-            "from rlps.cli import _build\n"
+            "from rlps.cli import build_parser\n"
             f"argv = [{cmd!r}, '--env', 'CartPole-v1'] if {cmd!r} != 'server' else ['server']\n"
-            "parser, mod = _build(argv, argv[0])\n"
+            "parser, mod = build_parser(argv, argv[0])\n"
             "mod.check(parser.parse_args(argv))\n"
             "print('torch' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -191,9 +191,9 @@ def test_flags_and_checks_import_no_torch(cmd):
 
 
 def parse(cmd: str, *argv: str):
-    from rlps.cli import _build
+    from rlps.cli import build_parser
 
-    parser, _ = _build([cmd, *argv], cmd)
+    parser, _ = build_parser([cmd, *argv], cmd)
     return parser.parse_args([cmd, *argv])
 
 
@@ -241,11 +241,10 @@ def test_train_config_values_sit_under_the_command_line(tmp_path):
 
 def test_every_flag_has_help_and_one_env_variable():
     for cmd in ("server", "worker", "train", "status", "health"):
-        from rlps.cli import _build
+        from rlps.cli import build_parser, command_actions
 
-        parser, _ = _build([cmd], cmd)
-        sub = parser._subparsers._group_actions[0].choices[cmd]
-        for a in sub._actions:
+        parser, _ = build_parser([cmd], cmd)
+        for a in command_actions(parser, cmd):
             assert a.help, (cmd, a.option_strings)
             if a.option_strings[0] not in ("-h", "--debug") and not a.option_strings[0].startswith("--no-"):
                 assert "[env RLPS_" in a.help, (cmd, a.option_strings)

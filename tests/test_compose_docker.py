@@ -122,6 +122,11 @@ class Stack:
             self._client, self._client_addr = ParameterServerClient(addr, timeout=5, retries=2), addr
         return self._client
 
+    def close_client(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
     def status(self):
         return self.rlps.status()
 
@@ -187,8 +192,7 @@ def stack():
                         s.compose("down", "-v", "--remove-orphans", "-t", "5")
                     except Exception as e:  # noqa: BLE001 - the engine is stopped anyway
                         print(f"docker-compose down failed: {e}")
-                if s._client is not None:
-                    s._client.close()
+                s.close_client()
         finally:
             with timer.part("engine: stop dockerd"):
                 engine.stop()

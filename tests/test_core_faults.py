@@ -126,7 +126,7 @@ def test_overflowing_merge_releases_the_weights_unchanged(dtype, value, aggregat
             await core.push(header(f"w{i}", 0, g), chunks(g))
         v, _, snap = await asyncio.wait_for(core.pull(1), 5)
         assert v == 1 and np.frombuffer(snap, dtype).tolist() == [0.0] * 4
-        assert core.metrics.rejected.labels("step_failed")._value.get() == 1
+        assert core.metrics.registry.get_sample_value("rlps_rejected_requests_total", {"reason": "step_failed"}) == 1
     asyncio.run(main())
 
 
@@ -167,7 +167,7 @@ def test_push_cancelled_during_a_threaded_fold_is_counted_once():
         g = {"a": np.ones(n, np.float32)}
         await core.push(header("w0", 0, g), chunks(g, size=1 << 20))
         in_fold, release, done = threading.Event(), threading.Event(), threading.Event()
-        fold = core._fold
+        fold = core.folder.fold
 
         def held_fold(*args):  # the fold as it is, held in its thread until the handler is cancelled
             in_fold.set()
@@ -177,7 +177,7 @@ def test_push_cancelled_during_a_threaded_fold_is_counted_once():
             finally:
                 done.set()
 
-        core._fold = held_fold
+        core.folder.fold = held_fold
         task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g, size=1 << 20)))
         assert await asyncio.to_thread(in_fold.wait, 10)
         task.cancel()
@@ -185,7 +185,7 @@ def test_push_cancelled_during_a_threaded_fold_is_counted_once():
             await task
         release.set()
         assert await asyncio.to_thread(done.wait, 10)
-        core._fold = fold
+        core.folder.fold = fold
         await asyncio.wait_for(core.push(header("w1", 0, g), chunks(g, size=1 << 20)), 10)
         v, _, snap = await asyncio.wait_for(core.pull(1), 10)
         assert v == 1 and np.frombuffer(snap, np.float32)[:4].tolist() == [-2.0] * 4  # not -3: folded twice
@@ -243,7 +243,7 @@ def test_push_folded_by_the_one_before_it_then_cancelled_counts_once():
         g = {"a": np.ones(8, np.float32)}
         task = asyncio.ensure_future(core.push(header("w1", 0, g), chunks(g)))
         await _ready(core, ["w1"])
-        a1, fold_together = core.arrivals["w1"], core.policy._fold_together
+        a1, fold_together = core.arrivals["w1"], core.policy.fold_together
 
         def then_cancel(*args):  # w1's handler is cancelled right after w0's pass folded it
             folded = fold_together(*args)
@@ -251,7 +251,7 @@ def test_push_folded_by_the_one_before_it_then_cancelled_counts_once():
             task.cancel()
             return folded
 
-        core.policy._fold_together = then_cancel
+        core.policy.fold_together = then_cancel
         await core.push(header("w0", 0, g), chunks(g))
         with pytest.raises(asyncio.CancelledError):
             await task
@@ -334,7 +334,7 @@ def test_answers_written_at_the_release_are_the_pulls_own_and_counted_once():
 
         async def pull(writer: _Writer, worker: str) -> list[bytes]:
             req = pb.PullRequest(worker_id=worker, min_version=1, inline=True)
-            items = [x.data async for x in servicer._session_pull(req, direct=writer)]
+            items = [x.data async for x in servicer.session_pull(req, direct=writer)]
             woke_before_write.append(not writer.written and writer.writable)
             return items
 

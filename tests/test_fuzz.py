@@ -213,7 +213,8 @@ def test_concurrent_shm_pushes_of_one_client(token_server):
     assert b.info.shm, "shared memory unavailable here"
     g, other = fuzz.grads_for(0, "b", 0), fuzz.grads_for(0, "b", 7)
     built = threading.Event()
-    header = b._header
+    # private: the moment the client has staged the second push (no outside event shows it)
+    header = b._payloads.header
 
     def header_then_signal(*args, **kw):  # the second push's bytes are staged (or not) once this returns
         h = header(*args, **kw)
@@ -221,7 +222,7 @@ def test_concurrent_shm_pushes_of_one_client(token_server):
             built.set()
         return h
 
-    b._header = header_then_signal
+    b._payloads.header = header_then_signal
     first = threading.Thread(target=lambda: b.push(0, g))  # index 1: waits for a (index 0) to fold
     first.start()
     wait = time.monotonic() + 10

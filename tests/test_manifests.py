@@ -15,8 +15,6 @@ the real CLI.
 
 from __future__ import annotations
 
-import argparse
-import importlib
 import json
 import os
 import re
@@ -161,12 +159,11 @@ def image_repo(image: str) -> str:
 
 def cli_flags(sub: str) -> set[str]:
     """Every option string of `rlps <sub>`, from the real argument parser."""
-    from rlps.cli import COMMANDS
 
-    module = importlib.import_module(COMMANDS[sub][0])
-    p = argparse.ArgumentParser()
-    module.add_arguments(p)
-    return {o for a in p._actions for o in a.option_strings if o.startswith("--")}
+    from rlps.cli import build_parser, command_actions
+
+    parser, _ = build_parser([sub], sub)
+    return {o for a in command_actions(parser, sub) for o in a.option_strings if o.startswith("--")}
 
 
 def env_name(flag: str) -> str:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from rlps.cli import _build
+from rlps.cli import build_parser
 from rlps.cli.flags import BARRIER
 from rlps.worker.envs import ObsNorm, make_envs
 from rlps.worker.nets import ActorCritic, build_policy
@@ -21,7 +21,7 @@ from test_worker import final_weights, run_workers
 
 
 def parse(*argv: str):
-    p, _ = _build(list(argv), argv[0])
+    p, _ = build_parser(list(argv), argv[0])
     return p.parse_args(list(argv))
 
 

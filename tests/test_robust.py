@@ -16,7 +16,7 @@ from rlps import ParameterServerClient
 from rlps.client import RlpsClientError
 from rlps.server.core import Settings
 from rlps.server.rules import make_rule
-from rlps.server.sums import RoundBuffer
+from rlps.server.buffer import RoundBuffer
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.wire import Spec
 from conftest import clients, model, scrape

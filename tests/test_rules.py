@@ -210,7 +210,7 @@ def test_fold_measures_the_push_norm_and_clips_bit_identically(weighted, n):
     scale c equals folding c * g; a push that is not clipped folds exactly as before."""
     import math
 
-    from rlps.server.sums import checked_norm, clip_scale, push_norm
+    from rlps.server.numeric import checked_norm, clip_scale, push_norm
     from rlps.wire import payload_views
 
     layout = [Spec("a", pb.FLOAT32, (n,)), Spec("h", pb.FLOAT16, (5,)), Spec("n", pb.FLOAT64, (3,), pb.STATISTIC)]
@@ -281,7 +281,7 @@ def test_fold_many_is_bit_identical_to_folding_one_by_one(weighted, exact, split
 def test_checked_norm_refuses_any_non_finite_value(bad, where):
     """The check that also measures the norm finds a NaN or inf in any tensor, dtype and chunk,
     statistics included, and among finite values whose squares overflow (1e30 in float32)."""
-    from rlps.server.sums import checked_norm
+    from rlps.server.numeric import checked_norm
     from rlps.wire import payload_views
 
     n = 3 * 65536 + 11

@@ -17,11 +17,12 @@ from concurrent.futures import ThreadPoolExecutor
 import grpc
 import numpy as np
 import pytest
+from conftest import clients, model, scrape, weights_bytes
 
 from rlps import ParameterServerClient, shm
 from rlps.client import RlpsClientError, StalePushError
 from rlps.errors import DeadlineExceeded
-from rlps.session import LocalSession, Session, TcpSession
+from rlps.payload import Payloads
 from rlps.server.app import ParameterServer, ServerConfig
 from rlps.server.core import Settings
 from rlps.server.interceptor import ServerInterceptor
@@ -29,8 +30,8 @@ from rlps.server.metrics import CallMetrics
 from rlps.server.servicer import ParameterServerServicer, add_to_server, handlers
 from rlps.v1 import parameter_server_pb2 as pb
 from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-from rlps.wire import specs_of
-from conftest import clients, model, scrape, weights_bytes
+from rlps.tuning import INLINE_BYTES, PARALLEL_MIN
+from rlps.wire import INLINE_LIMIT, specs_of
 
 PATHS = {
     "unary": dict(session=False, shm=False),
@@ -38,9 +39,9 @@ PATHS = {
     "session+tcp": dict(session=True, shm=False),  # the TCP session port
     "session+shm": dict(session=True, shm=True),  # shared memory and the local socket
 }
-#: The session each path's clients end up on (None: the unary calls).
-SESSIONS = {"unary": type(None), "session": Session, "session+tcp": TcpSession,
-            "session+shm": LocalSession if shm.available() else TcpSession}
+#: The transport each path's clients end up on.
+SESSIONS = {"unary": "unary", "session": "stream", "session+tcp": "tcp",
+            "session+shm": "local" if shm.available() else "tcp"}
 
 
 def wait_until(pred, timeout=10.0, what="condition"):
@@ -95,12 +96,43 @@ def test_every_path_gives_bit_identical_weights(make_server, rule):
                                    kind="parameters" if rule == "fedavg" else "gradient")
             assert {w.version for w in last} == {3}
             assert all(w.tensors["t2"].tobytes() == last[0].tensors["t2"].tobytes() for w in last)
-            assert [type(c._session) for c in cs] == [SESSIONS[name]] * 3
+            assert [c.transport for c in cs] == [SESSIONS[name]] * 3
             results[name, tuple(order)] = weights_bytes(s)
             m = scrape(s)
             shm_pushed = m.get("rlps_shm_bytes_total{direction=push}", 0)
             assert (shm_pushed > 0) == (name == "session+shm" and shm.available()), m
     assert len(set(results.values())) == 1, "paths or arrival orders disagree"
+
+
+#: Large models: 5 MB (chunked on every session, numeric work in a thread above INLINE_BYTES)
+#: and 10 MB in one tensor above PARALLEL_MIN elements (the fold and checks split across cores).
+LARGE = {"5MB": ((1250, 1000), (32,)), "10MB": ((PARALLEL_MIN + 400_000,), (64,))}
+
+
+@pytest.mark.parametrize("size", list(LARGE))
+@pytest.mark.parametrize("rule", ["r-weighted", "sum"])
+def test_every_transport_and_encoding_gives_bit_identical_weights_for_large_models(make_server, rule, size):
+    """The same pushes over every transport (unary, gRPC stream, TCP session, local socket) and
+    encoding (chunks, shared memory) and in two arrival orders give the same weights, bit for bit."""
+    paths = {**PATHS, "unary+shm": dict(session=False, shm=True)}
+    results = {}
+    for name, kw in paths.items():
+        for order in ([0, 1, 2], [2, 0, 1]):
+            s = make_server(workers=3, aggregator=rule, optimizer="adam", lr=1e-2)
+            init = model(sizes=LARGE[size])
+            assert sum(v.nbytes for v in init.values()) > max(INLINE_LIMIT, INLINE_BYTES)
+            cs = clients(s, 3, init, **kw)
+            rng = np.random.default_rng(5)
+            gs = [{k: rng.standard_normal(v.shape).astype(np.float32) for k, v in init.items()} for _ in cs]
+            last = rounds_in_order(s, cs, gs, 2, order, exchange=not name.startswith("unary"))
+            assert {w.version for w in last} == {2}
+            assert [c.transport for c in cs] == [SESSIONS.get(name, "unary")] * 3
+            uses_shm = kw["shm"] and shm.available()
+            assert (scrape(s).get("rlps_shm_bytes_total{direction=push}", 0) > 0) == uses_shm
+            results[name, tuple(order)] = weights_bytes(s)
+            for c in cs:
+                c.close()
+    assert len(set(results.values())) == 1, "transports, encodings or arrival orders disagree"
 
 
 def test_push_then_pull_still_works_on_the_session(make_server):
@@ -127,7 +159,8 @@ def test_one_client_shared_by_threads_pushes_while_another_thread_waits_in_pull(
         want -= 2.0  # the sum of two unit gradients at lr 1
         with ThreadPoolExecutor(1) as ex:
             waiting = ex.submit(cs[0].pull, v + 1, 10)
-            wait_until(lambda: cs[0]._session_lock.locked() or waiting.done(), what="pull on the session")
+            # private: whether the pull holds the transport (no server state shows it on every path)
+            wait_until(lambda: cs[0]._lock.locked() or waiting.done(), what="pull on the session")
             assert cs[0].push(v, g).round == v
             assert cs[1].exchange(v, g).version == v + 1
             w = waiting.result(10)
@@ -232,7 +265,7 @@ def test_client_falls_back_to_plain_calls_on_a_server_without_session():
         c.join(init)
         c.propose_initial(init)
         w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
-        assert w.version == 1 and not c.use_session
+        assert w.version == 1 and c.transport == "unary"
         np.testing.assert_array_equal(w.tensors["t0"], init["t0"] - 1.0)
         c.close()
     finally:
@@ -260,7 +293,7 @@ def test_shared_memory_is_not_used_across_ipc_namespaces(tmp_path):
         np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 1.0)
         # only the server's own files (its slots and local-session socket) are in its folder
         assert all(n.startswith(("rlps-srv-", "rlps-sock-")) for n in os.listdir(tmp_path)), os.listdir(tmp_path)
-        assert c._session_socket == "" and isinstance(c._session, TcpSession)
+        assert c.info.session_socket == "" and c.transport == "tcp"
         c.close()
     finally:
         proc.terminate()
@@ -287,10 +320,12 @@ def test_a_reader_notices_a_slot_overwritten_while_it_read(make_server):
     stale = s.call(lambda: s.core.model.released)  # version 0, in slot A
     header = pb.PullHeader(version=0, tensors=stale.tensor_protos(), total_bytes=len(stale.view))
     header.shm.CopyFrom(stale.shm_ref())
-    assert c._read_shm(header).version == 0
+    reader = Payloads(recycle=True, zero_copy=False)  # the client's pull side
+    assert reader.read_shm(header).version == 0
     for v in range(2):  # version 1 goes to slot B, version 2 reuses slot A
         c.exchange(v, g, loss=1.0)
-    assert c._read_shm(header) is None
+    assert reader.read_shm(header) is None
+    reader.close()
     assert c.pull(0).version == 2
 
 
@@ -366,12 +401,12 @@ def test_a_segment_the_server_cannot_open_falls_back_to_the_stream(make_server):
     before = scrape(s)["rlps_shm_bytes_total{direction=push}"]  # the initial weights came this way
     gone = shm.Segment.create("cli", sum(v.nbytes for v in init.values()))
     os.unlink(os.path.join(shm.SHM_DIR, gone.name))  # mapped here, no longer openable by name
-    c._push_segment = gone
+    c._payloads._segment = gone  # private: a segment the server cannot open, made on purpose
     w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()}, loss=1.0)
     np.testing.assert_array_equal(w.tensors["t0"], init["t0"] - 1.0)
     m = scrape(s)
     assert m["rlps_rejected_requests_total{reason=shm_unavailable}"] == 1
-    assert m["rlps_shm_bytes_total{direction=push}"] == before and not c._shm_ok
+    assert m["rlps_shm_bytes_total{direction=push}"] == before and not c.uses_shm
 
 
 def test_pulls_stream_a_few_at_a_time_and_stalled_readers_cannot_block_the_rest(make_server):
@@ -498,18 +533,18 @@ def test_a_pulls_specs_are_parsed_once_per_layout_and_a_new_layout_is_read_again
     header with other tensors, even of the same names and total size, is parsed again."""
     from rlps.wire import Spec
 
-    c = ParameterServerClient("127.0.0.1:1", name="x")  # no call is made
+    c = Payloads(recycle=False, zero_copy=False)  # the client's pull side
     a = [Spec("w", pb.FLOAT32, (6, 4)), Spec("b", pb.FLOAT32, (4,))]
     b = [Spec("w", pb.FLOAT32, (4, 6)), Spec("b", pb.FLOAT32, (4,))]  # same names and bytes, w transposed
     h = lambda specs: pb.PullHeader.FromString(  # noqa: E731 (a fresh parse, as from the wire)
         pb.PullHeader(version=1, tensors=[s.to_proto() for s in specs]).SerializeToString())
-    first = c._specs_of(h(a))
-    assert first == a and c._specs_of(h(a)) is first
-    again = c._specs_of(h(b))
+    first = c.specs_of(h(a))
+    assert first == a and c.specs_of(h(a)) is first
+    again = c.specs_of(h(b))
     assert again == b and again is not first
-    w = c._weights(h(b), bytearray(28 * 4))
+    w = c.weights(h(b), bytearray(28 * 4))
     assert w.tensors["w"].shape == (4, 6) and w.tensors["b"].shape == (4,)
-    assert c._specs_of(h(a)) == a
+    assert c.specs_of(h(a)) == a
     c.close()
 
 
@@ -518,7 +553,7 @@ def test_a_pulls_specs_are_parsed_once_per_layout_and_a_new_layout_is_read_again
 def test_a_push_framed_with_its_data_is_the_message_protobuf_writes(field, sizes):
     """A socket session writes a small push's header and its bytes without joining them
     (session.with_data); the frame must hold exactly the message protobuf would build."""
-    from rlps.session import FRAME, with_data
+    from rlps.framing import FRAME, with_data
 
     arrays = [np.arange(n, dtype=np.float32) + i for i, n in enumerate(sizes)]
     views = [memoryview(a).cast("B") for a in arrays]

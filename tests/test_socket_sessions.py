@@ -28,14 +28,15 @@ from rlps import ParameterServerClient, shm
 from rlps.channel import MAX_MESSAGE_BYTES
 from rlps.client import RlpsClientError
 from rlps.errors import DeadlineExceeded
+from rlps.framing import FRAME, data_header, frame
 from rlps.server.app import ServerConfig, ServerHandle
 from rlps.server.core import Settings
-from rlps.session import FRAME, LocalSession, Session, SocketSession, TcpSession, Watchdog, frame
+from rlps.session import LocalSession, SocketSession, TcpSession, Watchdog
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import data_header
+from rlps.wire import specs_of
 
 #: The session a client of each kind ends up on.
-SESSION = {"unix": LocalSession, "tcp": TcpSession}
+SESSION = {"unix": "local", "tcp": "tcp"}
 
 
 @pytest.fixture(params=["unix", "tcp"])
@@ -82,7 +83,7 @@ def train(address: str, rounds: int, init: dict[str, np.ndarray] | None = None,
         t.start()
     for t in threads:
         t.join(60)
-    kinds = [type(c._session) for c in clients]
+    kinds = [c.transport for c in clients]
     weights = {k: np.array(v) for k, v in out[0].tensors.items()}
     for c in clients:
         c.close()
@@ -105,13 +106,13 @@ def read_frame(sock: socket.socket) -> bytes:
 
 def raw(c: ParameterServerClient, token: str = "") -> socket.socket:
     """A bare connection to the socket the server offered client c, with the token frame sent."""
-    if c._session_socket:
+    if c.info.session_socket:
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         s.settimeout(10)
-        s.connect(c._session_socket)
+        s.connect(c.info.session_socket)
     else:
-        assert c._session_port
-        s = socket.create_connection(("127.0.0.1", c._session_port), timeout=10)
+        assert c.info.session_port
+        s = socket.create_connection(("127.0.0.1", c.info.session_port), timeout=10)
     s.sendall(frame(token.encode()))
     return s
 
@@ -180,7 +181,7 @@ def test_clients_take_their_socket_and_end_with_the_session_calls_weights():
         with server() as h:
             kinds, weights = train(h.address, 12, **kw)
             assert h.core.model.version == 12
-        assert kinds == [SESSION.get(name, Session)] * 2, name
+        assert kinds == [SESSION.get(name, "stream")] * 2, name
         got[name] = weights
     for name, w in got.items():
         assert w.keys() == got["grpc"].keys()
@@ -199,7 +200,7 @@ def test_streamed_pushes_and_pulls_on_the_tcp_port_give_the_session_calls_weight
     for name, kw in {"tcp": {}, "grpc": dict(tcp_session=False)}.items():
         with server() as h:
             kinds, got[name] = train(h.address, 3, init, shm=False, chunk_bytes=chunk_bytes, **kw)
-        assert kinds == [TcpSession if name == "tcp" else Session] * 2
+        assert kinds == ["tcp" if name == "tcp" else "stream"] * 2
     for k in init:
         np.testing.assert_array_equal(got["tcp"][k], got["grpc"][k])
         assert not np.array_equal(got["tcp"][k], init[k])
@@ -211,13 +212,14 @@ def test_a_client_that_cannot_reach_the_socket_takes_the_next_way(kind):
         c = client(h.address, kind, name="w")
         c.join(init)
         if kind == "unix":
-            path = c._session_socket
+            path = c.info.session_socket
             assert path and os.path.exists(path)
             os.unlink(path)  # as if the worker saw another mount namespace's /dev/shm
         else:
-            port = c._session_port
+            port = c.info.session_port
             assert port
-            h.call(lambda: [s.close() for s in h.server.socket_sessions._servers  # a port not published
+            # private: closing the TCP listener alone, as a port that is not published
+            h.call(lambda: [s.close() for s in h.server.socket_sessions._servers
                             if s.sockets and s.sockets[0].family == socket.AF_INET])
             with pytest.raises(OSError):
                 socket.create_connection(("127.0.0.1", port), timeout=5)
@@ -225,9 +227,9 @@ def test_a_client_that_cannot_reach_the_socket_takes_the_next_way(kind):
         w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
         np.testing.assert_array_equal(w.tensors["t1"], init["t1"] - 0.5)
         if kind == "unix":  # the next way: the TCP session port
-            assert isinstance(c._session, TcpSession) and c._session_socket == ""
+            assert c.transport == "tcp"
         else:
-            assert isinstance(c._session, Session) and c._session_port == 0
+            assert c.transport == "stream"
         c.close()
 
 
@@ -243,7 +245,7 @@ def test_the_socket_refuses_a_wrong_token_and_lets_the_right_one_in(kind):
         assert pb.SessionResponse.FromString(read_frame(s)).error.reason == "unauthenticated"
         s.close()
         w = c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
-        assert isinstance(c._session, SESSION[kind]) and w.version == 1
+        assert c.transport == SESSION[kind] and w.version == 1
         c.close()
 
 
@@ -286,7 +288,7 @@ def test_a_push_cut_short_on_the_tcp_port_counts_nothing():
         s = raw(c)
         total = sum(v.nbytes for v in init.values())
         header = pb.PushHeader(worker_id=c.worker_id, version=0, total_bytes=total,
-                               tensors=[t.to_proto() for t in c._join_specs])
+                               tensors=[t.to_proto() for t in specs_of(init)])
         s.sendall(frame(pb.SessionRequest(push=header).SerializeToString()))
         s.sendall(frame(data_header(total // 2) + b"\0" * (total // 2)))
         s.close()
@@ -318,7 +320,7 @@ def test_a_wait_at_the_barrier_ends_at_its_deadline_and_the_retry_completes_the_
         wb = b.exchange(0, g)
         t.join(30)
         assert wb.version == got["a"].version == 1
-        assert got["a"].pushed.duplicate and isinstance(a._session, SESSION[kind])
+        assert got["a"].pushed.duplicate and a.transport == SESSION[kind]
         np.testing.assert_array_equal(wb.tensors["t1"], init["t1"] - 0.5 * 2)  # a counted once
         for c in (a, b):
             c.close()
@@ -375,8 +377,8 @@ def test_after_a_server_restart_the_client_finds_the_new_socket(kind):
     c.join(init)
     c.propose_initial(init)
     c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
-    old = c._session_socket or c._session_port
-    assert isinstance(c._session, SESSION[kind])
+    old = c.info.session_socket or c.info.session_port
+    assert c.transport == SESSION[kind]
     first.stop()
     if kind == "unix":
         assert not os.path.exists(old)  # a stopped server removes its socket
@@ -387,8 +389,8 @@ def test_after_a_server_restart_the_client_finds_the_new_socket(kind):
         d.propose_initial(init)
         w = c.pull(0)  # the old session breaks, the old socket is gone, the server forgot c: re-join
         assert w.version == 0
-        now = c._session_socket or c._session_port
-        assert now not in ("", 0, old) and isinstance(c._session, SESSION[kind])
+        now = c.info.session_socket or c.info.session_port
+        assert now not in ("", 0, old) and c.transport == SESSION[kind]
         assert now == (second.server.socket_sessions.path if kind == "unix" else second.server.socket_sessions.port)
         for x in (c, d):
             x.close()
@@ -397,18 +399,18 @@ def test_after_a_server_restart_the_client_finds_the_new_socket(kind):
 
 
 def test_a_refusal_that_ends_the_socket_session_raises_like_the_failed_call(kind):
-    """A wrong token ends the session: the client's socket session raises the status and reason
-    a failed gRPC call would carry, and is closed (the next operation opens a new session)."""
+    """A wrong token ends the session: the client's socket session raises the client's error with
+    the status and reason a failed gRPC call would carry, and is closed (the next operation opens a new session)."""
     with server(workers=1, token="s3cret") as h:
         init, c = one(h, kind, token="s3cret")
         if kind == "unix":
-            s = LocalSession(c._session_socket, "wrong", 10, Watchdog())
+            s = LocalSession(c.info.session_socket, "wrong", 10, Watchdog())
         else:
-            s = TcpSession("127.0.0.1", c._session_port, "wrong", 10, Watchdog())
-        with pytest.raises(grpc.RpcError) as e:
+            s = TcpSession("127.0.0.1", c.info.session_port, "wrong", 10, Watchdog())
+        with pytest.raises(RlpsClientError) as e:
             s.recv()
-        assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
-        assert dict(e.value.trailing_metadata())["rlps-reason"] == "unauthenticated" and s.closed
+        assert e.value.code == grpc.StatusCode.UNAUTHENTICATED
+        assert e.value.reason == "unauthenticated" and s.closed
         c.close()
 
 
@@ -439,7 +441,7 @@ def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_a
     parked one."""
     import asyncio
 
-    from rlps.server.socket_sessions import SCRATCH_BYTES, FrameReader
+    from rlps.server.frames import SCRATCH_BYTES, FrameReader
 
     first = np.random.default_rng(1).integers(0, 256, 3 << 20, dtype=np.uint8).tobytes()
     second = np.random.default_rng(2).integers(0, 256, 3 << 20, dtype=np.uint8).tobytes()
@@ -458,14 +460,14 @@ def test_a_large_frame_nobody_asked_for_parks_no_buffer_and_arrives_whole_when_a
             await asyncio.sleep(0.01)
         r = readers[0]
         assert bytes(await asyncio.wait_for(r.read(), 20)) == first
-        while not r._deferred and loop.time() < deadline:
+        while not r.parked and loop.time() < deadline:
             await asyncio.sleep(0.01)  # until the second frame's header is in (the condition decides)
-        assert r._deferred and r._body is None and not r.transport.is_reading()
-        assert r._hi - r._lo <= SCRATCH_BYTES
+        assert r.parked and r.receiving[0] is None and not r.transport.is_reading()
+        assert r.unparsed <= SCRATCH_BYTES
         for x in smalls:
             assert bytes(await asyncio.wait_for(r.read(), 20)) == x
             await asyncio.sleep(0.05)  # the loop may serve the socket (it must not be reading)
-            assert r._deferred and r._body is None and not r.transport.is_reading()
+            assert r.parked and r.receiving[0] is None and not r.transport.is_reading()
         assert bytes(await asyncio.wait_for(r.read(), 20)) == second
         await asyncio.wait_for(sender, 20)
         sock.close()
@@ -478,7 +480,7 @@ async def _reader_and_socket():
     """A FrameReader on a loopback listener and the client socket connected to it."""
     import asyncio
 
-    from rlps.server.socket_sessions import FrameReader
+    from rlps.server.frames import FrameReader
 
     loop = asyncio.get_running_loop()
     readers: list = []
@@ -497,7 +499,7 @@ def test_a_data_chunk_lands_in_the_buffer_the_session_names_and_nothing_else_doe
     place named, any frame after the one that landed."""
     import asyncio
 
-    from rlps.server.socket_sessions import Landed
+    from rlps.server.frames import Landed
 
     rng = np.random.default_rng(3)
     one, two, other = (rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in (3 << 20, 2 << 20, 1 << 20))
@@ -542,7 +544,7 @@ def test_a_chunk_still_arriving_when_its_place_is_withdrawn_goes_on_in_memory_of
     delivered whole."""
     import asyncio
 
-    from rlps.server.socket_sessions import Landed
+    from rlps.server.frames import Landed
 
     payload = np.random.default_rng(4).integers(0, 256, 4 << 20, dtype=np.uint8).tobytes()
     wire = frame(data_header(len(payload)) + payload)
@@ -556,9 +558,9 @@ def test_a_chunk_still_arriving_when_its_place_is_withdrawn_goes_on_in_memory_of
         pending = asyncio.ensure_future(r.read())
         await loop.run_in_executor(None, sock.sendall, wire[:half])
         deadline = loop.time() + 20
-        while r._body_got < half - 64 and loop.time() < deadline:
+        while r.receiving[1] < half - 64 and loop.time() < deadline:
             await asyncio.sleep(0.01)
-        assert r._borrowed and r._body.obj is staging
+        assert r.receiving[0] is staging
         r.land(None)
         staging[:] = b"\xaa" * len(staging)  # the next push's bytes
         await loop.run_in_executor(None, sock.sendall, wire[half:])
@@ -574,11 +576,11 @@ def test_a_chunk_still_arriving_when_its_place_is_withdrawn_goes_on_in_memory_of
 def test_a_connection_that_never_sends_its_token_is_closed_at_the_header_timeout(kind):
     with server(workers=1, header_timeout=0.5) as h:
         init, c = one(h, kind)
-        s = socket.create_connection(("127.0.0.1", c._session_port), timeout=10) if kind == "tcp" else None
+        s = socket.create_connection(("127.0.0.1", c.info.session_port), timeout=10) if kind == "tcp" else None
         if s is None:
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             s.settimeout(10)
-            s.connect(c._session_socket)
+            s.connect(c.info.session_socket)
         err = pb.SessionResponse.FromString(read_frame(s)).error  # nothing sent: the server gives up
         assert err.code == grpc.StatusCode.DEADLINE_EXCEEDED.value[0] and err.reason == "header_timeout"
         assert closed(s)
@@ -595,8 +597,8 @@ def test_tcp_session_sockets_have_no_delay_and_keepalive_on_both_ends():
     with server(workers=1) as h:
         init, c = one(h, "tcp")
         c.exchange(0, {k: np.ones_like(v) for k, v in init.items()})
-        assert isinstance(c._session, TcpSession)
-        ends = [c._session._sock]
+        assert c.transport == "tcp"
+        ends = [c._transport.session._sock]  # private: the options of the client's own socket
         conns = h.call(lambda: [r.transport.get_extra_info("socket") for r in _readers(h)])
         ends += conns
         assert len(ends) >= 2
@@ -624,7 +626,7 @@ def _readers(h: ServerHandle) -> list:
 def test_the_tcp_session_host_is_read_from_the_grpc_target(target, host):
     """The session port is reached on the host the channel dials; a target whose host cannot be
     read (a Unix socket, a bare IPv6 address) gets no TCP session (the Session call serves)."""
-    from rlps.session import tcp_host
+    from rlps.channel import tcp_host
 
     assert tcp_host(target) == host
 
@@ -641,17 +643,17 @@ def test_a_peer_that_stops_answering_or_reading_ends_the_operation_at_its_deadli
     s = TcpSession("127.0.0.1", listener.getsockname()[1], None, 5, Watchdog())
     t.join(10)
     try:
-        assert s._sock.gettimeout() is None
+        assert s._sock.gettimeout() is None  # private: the session's own socket blocks (no per-call timeout)
         s.arm(0.4)
         t0 = time.monotonic()
-        with pytest.raises(grpc.RpcError) as e:
+        with pytest.raises(DeadlineExceeded) as e:
             if op == "recv":
                 s.recv()  # the peer never answers
             else:
                 s.send(memoryview(bytearray(256 << 20)))  # the peer never reads: buffers fill, sendmsg blocks
         took = time.monotonic() - t0
         s.disarm()
-        assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
         assert 0.35 <= took < 5
         assert s.closed
     finally:
@@ -675,7 +677,7 @@ def test_the_read_ahead_gives_every_frame_exactly_whatever_the_sizes_and_the_pie
         sizes = [0, 1, 3, 11, 4096, READ_AHEAD // 2 - 1, READ_AHEAD // 2, READ_AHEAD - 5, READ_AHEAD,
                  READ_AHEAD + 7, 300_000, 5, 2, READ_AHEAD * 3 + 1, 1]
         frames = [rng.bytes(n) for n in sizes]
-        wire = b"".join(FRAME.pack(len(f)) + f for f in frames)
+        wire = b"".join(frame(data_header(len(f)) + f) for f in frames)  # data messages
 
         def send():
             pos = 0
@@ -688,12 +690,11 @@ def test_the_read_ahead_gives_every_frame_exactly_whatever_the_sizes_and_the_pie
         t.start()
         s.arm(30)
         for i, f in enumerate(frames):
-            n = s._length()
-            if i % 2:
-                got = bytearray(n)
-                s._read_into(memoryview(got))
+            if i % 2:  # straight into a buffer of the caller's
+                got = bytearray(len(f))
+                assert s.recv_into(memoryview(got)) == len(f)
             else:
-                got = s._read(n)
+                got = s.recv()
             assert bytes(got) == f, f"frame {i} of {len(f)} bytes"
         s.disarm()
         t.join(10)

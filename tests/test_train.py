@@ -103,8 +103,8 @@ def test_the_verdict_is_the_moment_the_run_stopped(tmp_path):
     assert run.stop.is_set() and run.reason.startswith("target reward 195")
     for v in (5, 6, 7):  # after the stop: low rewards that would pull the running mean under 195
         run.on_round(rnd(v, 0.0))
-    run._finish("interrupted")  # a later reason does not replace the verdict either
-    assert run._write_results(None) == 0
+    run.finish("interrupted")  # a later reason does not replace the verdict either
+    assert run.write_results(None) == 0
     done = json.loads((run.dir / "done.json").read_text())
     assert done["solved"] and done["complete"]
     assert done["running_reward"] == pytest.approx(200.0) and done["rounds"] == 4 and done["env_steps"] == 400

@@ -17,11 +17,11 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from conftest import clients, held_port, model, scrape, weights_bytes
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from rlps import ParameterServerClient
-from conftest import clients, held_port, model, scrape, weights_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -78,11 +78,12 @@ def test_checkpoint_resume_continues_exactly(make_server, tmp_path):
 
 
 def _pki(tmp: Path) -> dict[str, Path]:
+    import ipaddress
+
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
-    import ipaddress
 
     now = datetime.datetime.now(datetime.timezone.utc)
 
@@ -134,8 +135,8 @@ def test_mutual_tls_with_token(make_server, tmp_path):
     ok.push(0, init, reward=1, loss=1)
     assert ok.pull(1).version == 1
     # No plaintext TCP session port beside a TLS port: the session runs on the TLS channel.
-    assert ok._session_port == 0 and (s.server.socket_sessions is None or s.server.socket_sessions.port == 0)
-    assert ok.pull(1).version == 1 and type(ok._session).__name__ in ("Session", "LocalSession")
+    assert ok.info.session_port == 0 and (s.server.socket_sessions is None or s.server.socket_sessions.port == 0)
+    assert ok.pull(1).version == 1 and ok.transport in ("stream", "local")
     # Right certificate, no token: UNAUTHENTICATED.
     no_token = ParameterServerClient(target, name="b", token="", root_certificates=pki["ca.pem"].read_bytes(),
                                      private_key=pki["client.key"].read_bytes(),
@@ -206,9 +207,9 @@ def test_generated_code_is_current(tmp_path):
 
 def test_fast_chunk_codec_is_wire_compatible(make_server):
     """The hand-written chunk framing equals protobuf's, both ways, and plain generated stubs interoperate."""
+    from rlps.framing import chunk_data, chunk_decoder, encode_chunk
     from rlps.v1 import parameter_server_pb2 as pb
     from rlps.v1 import parameter_server_pb2_grpc as pb_grpc
-    from rlps.wire import chunk_data, chunk_decoder, encode_chunk
 
     for n in (0, 1, 127, 128, 300, 70_000):
         raw = bytes(range(256)) * (n // 256) + bytes(n % 256)

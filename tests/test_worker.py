@@ -195,7 +195,7 @@ def test_stale_push_pulls_the_latest_and_goes_on(make_server, slow_rounds):
     for t in threads:
         t.join(120)
     assert rcs == {"w0": 0, "w1": 0}
-    stale = ws[1].metrics.stale_pushes._value.get()
+    stale = ws[1].metrics.registry.get_sample_value("rlps_worker_stale_pushes_total")
     assert stale >= 1 and ws[1].rounds == slow_rounds
     assert s.call(s.core.status).stragglers_dropped >= 1
 
@@ -291,4 +291,6 @@ def test_cli_flags_read_their_defaults_from_the_environment(monkeypatch):
     # the command line wins over the environment
     assert worker_config_from_args(p.parse_args(["--epochs", "5"])).ppo.epochs == 5
     # every flag is documented
-    assert all(a.help for a in p._actions)
+    from rlps.cli import build_parser, command_actions
+
+    assert all(a.help for a in command_actions(build_parser(["worker"], "worker")[0], "worker"))

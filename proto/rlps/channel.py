@@ -55,6 +55,9 @@ in src/python/grpcio/grpc/_cython/_cygrpc/operation.pyx.pxi).
 
 from __future__ import annotations
 
+import grpc
+
+from rlps.errors import Unavailable
 from rlps.tuning import CLIENT_STREAM_WINDOW, READ_BUFFER_BYTES, SERVER_STREAM_WINDOW  # noqa: F401
 from rlps.wire import CHUNK_LIMIT
 
@@ -138,3 +141,51 @@ def tune_session_socket(sock) -> None:
                         ("TCP_KEEPCNT", SESSION_KEEPALIVE_PROBES)):
         if hasattr(socket, name):  # Linux; elsewhere the system's keepalive timings
             sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)
+
+
+def open_channel(target: str, tls: tuple[bytes | None, bytes | None, bytes | None],
+                 options: list[tuple[str, int]] | None = None) -> grpc.Channel:
+    """A channel to ``target``: TLS when ``tls`` (root, key, chain) names certificates."""
+    root, key, chain = tls
+    if root or chain:
+        return grpc.secure_channel(target, grpc.ssl_channel_credentials(root, key, chain), options=options)
+    return grpc.insecure_channel(target, options=options)
+
+
+def wait_for_server(target: str, seconds: float, root_certificates: bytes | None = None,
+                    private_key: bytes | None = None, certificate_chain: bytes | None = None) -> None:
+    """Wait up to ``seconds`` for a connection to the server at ``target`` (TLS when
+    certificates are given), else raise Unavailable: a wrong address fails in seconds
+    instead of after a client's full retry schedule."""
+    channel = open_channel(target, (root_certificates, private_key, certificate_chain))
+    try:
+        grpc.channel_ready_future(channel).result(timeout=seconds)
+    except grpc.FutureTimeoutError:
+        raise Unavailable(grpc.StatusCode.UNAVAILABLE, f"no connection within {seconds:g} s") from None
+    finally:
+        channel.close()
+
+
+def tcp_host(target: str) -> str | None:
+    """The host part of a gRPC target ("host:port", "dns:///host:port", "ipv4:a:p,b:p",
+    "[::1]:p"), to reach the server's session port on the same host; None for a Unix
+    socket target or one we cannot read."""
+    t = target
+    for scheme in ("dns:", "ipv4:", "ipv6:"):
+        if t.startswith(scheme):
+            t = t[len(scheme):]
+            if t.startswith("//"):  # dns://[authority]/host:port
+                t = t[2:].split("/", 1)[-1]
+            break
+    else:
+        if ":" in t.split("/")[0] and t.split(":")[0] in ("unix", "unix-abstract", "vsock"):
+            return None
+    t = t.split(",")[0]
+    if t.startswith("/") or not t:
+        return None
+    if t.startswith("["):
+        end = t.find("]")
+        return t[1:end] if end > 0 else None
+    if t.count(":") > 1:  # a bare IPv6 address: host and port cannot be told apart
+        return None
+    return t.split(":")[0] or None

@@ -28,63 +28,56 @@ from typing import Any
 import grpc
 
 from rlps.channel import MAX_MESSAGE_BYTES, tune_session_socket
+from rlps.errors import RlpsClientError
+from rlps.framing import DATA_HEAD_MAX, FRAME, chunk_decoder, data_length, encode_chunk, frame, frame_parts, with_data
 from rlps.tuning import CLIENT_READ_AHEAD
 from rlps.v1 import parameter_server_pb2 as pb
-from rlps.wire import chunk_decoder, data_header, data_length, encode_chunk, varint
 
 _END = object()
 #: How long one session stream may live; operations have their own, shorter deadlines.
 SESSION_LIFETIME = 24 * 3600.0
+#: Refusals after which the server closes a socket session, as they end a gRPC Session call
+#: with that status: a push cut short or stalled, a wrong token, a frame over the limit.
+ENDING_CODES = frozenset(c.value[0] for c in (grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED,
+                                              grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.RESOURCE_EXHAUSTED))
 
 
-class SessionRefused(grpc.RpcError):
-    """A refusal the server sent inside the session (SessionError), shaped like a failed call."""
-
-    def __init__(self, err: pb.SessionError):
-        super().__init__(err.message)
-        self._code = next((c for c in grpc.StatusCode if c.value[0] == err.code), grpc.StatusCode.UNKNOWN)
-        self._details, self._reason = err.message, err.reason
-
-    def code(self) -> grpc.StatusCode:
-        return self._code
-
-    def details(self) -> str:
-        return self._details
-
-    def trailing_metadata(self):
-        return (("rlps-reason", self._reason),) if self._reason else ()
+def status_code(value: int) -> grpc.StatusCode:
+    """The StatusCode of a status's number (SessionError.code)."""
+    return next((c for c in grpc.StatusCode if c.value[0] == value), grpc.StatusCode.UNKNOWN)
 
 
-class _Failed(grpc.RpcError):
-    """A session that ended on the client's side, shaped like a failed call."""
-
-    def __init__(self, code: grpc.StatusCode, details: str, reason: str = ""):
-        super().__init__(details)
-        self._code, self._details, self._reason = code, details, reason
-
-    def code(self) -> grpc.StatusCode:
-        return self._code
-
-    def details(self) -> str:
-        return self._details
-
-    def trailing_metadata(self):
-        return (("rlps-reason", self._reason),) if self._reason else ()
+def refusal(err: pb.SessionError) -> RlpsClientError:
+    """A refusal the server sent inside a session (SessionError), as the client's error."""
+    return RlpsClientError.of(status_code(err.code), err.message, err.reason)
 
 
-def _expired() -> _Failed:
+def reason_of(e: grpc.RpcError) -> str:
+    """The server's machine-readable reason of a failed call (trailing metadata rlps-reason)."""
+    try:
+        return dict(e.trailing_metadata() or ()).get("rlps-reason", "")
+    except Exception:  # an error raised before the call had metadata
+        return ""
+
+
+def from_rpc(e: grpc.RpcError) -> RlpsClientError:
+    """A failed gRPC call as the client's error."""
+    return RlpsClientError.of(e.code(), e.details() or "", reason_of(e))
+
+
+def _expired() -> RlpsClientError:
     """An operation's deadline passed (the watchdog cancelled the stream, or the socket timed out)."""
-    return _Failed(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline exceeded while waiting on the session")
+    return RlpsClientError.of(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline exceeded while waiting on the session")
 
 
-def _ended() -> _Failed:
+def _ended() -> RlpsClientError:
     """The server closed the session between answers (e.g. while shutting down)."""
-    return _Failed(grpc.StatusCode.UNAVAILABLE, "the session stream ended")
+    return RlpsClientError.of(grpc.StatusCode.UNAVAILABLE, "the session stream ended")
 
 
-def _cancelled() -> _Failed:
+def _cancelled() -> RlpsClientError:
     """The client cancelled the session (ParameterServerClient.cancel)."""
-    return _Failed(grpc.StatusCode.CANCELLED, "the session was cancelled")
+    return RlpsClientError.of(grpc.StatusCode.CANCELLED, "the session was cancelled")
 
 
 class Watchdog:
@@ -163,7 +156,7 @@ class Session:
             self.close()
             if self._watchdog.fired and e.code() == grpc.StatusCode.CANCELLED:
                 raise _expired() from None
-            raise
+            raise from_rpc(e) from None
 
     def cancel(self) -> None:
         self._call.cancel()
@@ -173,81 +166,6 @@ class Session:
             self.closed = True
             self._q.put(_END)
             self._call.cancel()
-
-
-#: A socket session's frame length prefix (the .proto: JoinResponse.session_socket).
-FRAME = struct.Struct("<I")
-#: Refusals after which the server closes a socket session, as they end a gRPC Session call
-#: with that status: a push cut short or stalled, a wrong token, a frame over the limit.
-ENDING_CODES = frozenset(c.value[0] for c in (grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED,
-                                              grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.RESOURCE_EXHAUSTED))
-
-
-def frame(data: bytes) -> bytes:
-    return FRAME.pack(len(data)) + data
-
-
-def data_prefix(n: int) -> bytes:
-    """A frame's length prefix and a data chunk's header, for a payload of n bytes sent after it."""
-    head = data_header(n)
-    return FRAME.pack(len(head) + n) + head
-
-
-def _parts(messages) -> list:
-    """The frames of `messages` as buffers for sendmsg: a data chunk's payload is not copied."""
-    parts: list = []
-    for m in messages:
-        if isinstance(m, (bytes, bytearray, memoryview)):
-            view = memoryview(m).cast("B")
-            parts += (data_prefix(len(view)), view)
-        else:
-            parts.append(frame(encode_chunk(m)))
-    return parts
-
-
-#: The tags of PushHeader.data and of the SessionRequest fields a push travels in (length-delimited).
-_DATA_TAG = varint(pb.PushHeader.DESCRIPTOR.fields_by_name["data"].number << 3 | 2)
-_FIELD_TAGS = {f: varint(pb.SessionRequest.DESCRIPTOR.fields_by_name[f].number << 3 | 2) for f in ("push", "exchange")}
-
-
-def with_data(field: str, header: pb.PushHeader, views) -> list:
-    """The frame of SessionRequest{field: header} with header.data set to the concatenated
-    `views`, as buffers for sendmsg: protobuf serializes the header, and its data field
-    follows as a tag, a length and the views themselves. Parsers accept a message's fields
-    in any order, so this is the message protobuf would write (tests/test_session.py checks
-    that it parses to the same), minus three copies of the payload (the join, the
-    SessionRequest's copy of the header, its serialization)."""
-    n = sum(len(v) for v in views)
-    head = header.SerializeToString()
-    data = _DATA_TAG + varint(n)
-    body = len(head) + len(data) + n
-    outer = _FIELD_TAGS[field] + varint(body)
-    return [FRAME.pack(len(outer) + body) + outer + head + data, *views]
-
-
-def tcp_host(target: str) -> str | None:
-    """The host part of a gRPC target ("host:port", "dns:///host:port", "ipv4:a:p,b:p",
-    "[::1]:p"), to reach the server's session port on the same host; None for a Unix
-    socket target or one we cannot read."""
-    t = target
-    for scheme in ("dns:", "ipv4:", "ipv6:"):
-        if t.startswith(scheme):
-            t = t[len(scheme):]
-            if t.startswith("//"):  # dns://[authority]/host:port
-                t = t[2:].split("/", 1)[-1]
-            break
-    else:
-        if ":" in t.split("/")[0] and t.split(":")[0] in ("unix", "unix-abstract", "vsock"):
-            return None
-    t = t.split(",")[0]
-    if t.startswith("/") or not t:
-        return None
-    if t.startswith("["):
-        end = t.find("]")
-        return t[1:end] if end > 0 else None
-    if t.count(":") > 1:  # a bare IPv6 address: host and port cannot be told apart
-        return None
-    return t.split(":")[0] or None
 
 
 READ_AHEAD = CLIENT_READ_AHEAD
@@ -287,7 +205,7 @@ class SocketSession:
         if self._watchdog.fired:  # it fired as the operation ended: the socket is shut down
             self.close()
 
-    def _broken(self) -> grpc.RpcError:
+    def _broken(self) -> RlpsClientError:
         """The error of a socket that failed: DEADLINE_EXCEEDED when the watchdog shut it down,
         CANCELLED when this client cancelled or closed it (from another thread, say), as a
         cancelled gRPC call; else UNAVAILABLE (retried)."""
@@ -297,7 +215,7 @@ class SocketSession:
 
     def send(self, *messages) -> None:
         """Frames for the messages; a data chunk (bytes, memoryview) goes out without a copy."""
-        self._send_parts(_parts(messages))
+        self._send_parts(frame_parts(messages))
 
     def _send_parts(self, parts: list) -> None:
         try:
@@ -376,22 +294,27 @@ class SocketSession:
         self._lo += n
         return view
 
+    def _small(self, n: int) -> memoryview:
+        """`_take` of a few bytes (always within the read-ahead buffer)."""
+        view = self._take(n)
+        assert view is not None
+        return view
+
     def _length(self) -> int:
-        n, = FRAME.unpack_from(self._take(FRAME.size))
+        n, = FRAME.unpack_from(self._small(FRAME.size))
         if n > MAX_MESSAGE_BYTES:
             self.close()
-            raise _Failed(grpc.StatusCode.RESOURCE_EXHAUSTED, f"a frame of {n} bytes from the server is over the "
-                          f"limit of {MAX_MESSAGE_BYTES}")
+            raise RlpsClientError.of(grpc.StatusCode.RESOURCE_EXHAUSTED, f"a frame of {n} bytes from the server "
+                                     f"is over the limit of {MAX_MESSAGE_BYTES}")
         return n
 
     def _message(self, data):
-        """A decoded answer; a refusal that ends the session raises like the failed gRPC call
-        would (its status and rlps-reason)."""
+        """A decoded answer; a refusal that ends the session raises, as the failed gRPC call
+        would (its status and rlps-reason), and closes it."""
         msg = self._decode(data)
         if not isinstance(msg, memoryview) and msg.WhichOneof("payload") == "error" and msg.error.code in ENDING_CODES:
             self.close()
-            code = next((c for c in grpc.StatusCode if c.value[0] == msg.error.code), grpc.StatusCode.UNKNOWN)
-            raise _Failed(code, msg.error.message, msg.error.reason)
+            raise refusal(msg.error)
         return msg
 
     def recv(self):
@@ -407,7 +330,7 @@ class SocketSession:
         """The next answer; a data message's bytes are read straight into `dst` (no copy) and
         their count returned. Anything else is returned as recv() would."""
         n = self._length()
-        head = bytes(self._take(min(n, 11)))
+        head = bytes(self._small(min(n, DATA_HEAD_MAX)))
         parsed = data_length(head)
         if parsed is None or parsed[0] + parsed[1] != n or parsed[0] > len(dst):
             return self._message(head + self._read(n - len(head)))

@@ -67,7 +67,8 @@ class Spec:
         return _DTYPES.get(self.dtype, np.dtype("<u2"))
 
     def to_proto(self) -> pb.TensorSpec:
-        return pb.TensorSpec(name=self.name, dtype=self.dtype, shape=self.shape, role=self.role)
+        return pb.TensorSpec(name=self.name, dtype=pb.DType.ValueType(self.dtype), shape=self.shape,
+                             role=pb.TensorRole.ValueType(self.role))
 
     @staticmethod
     def from_proto(msg: pb.TensorSpec) -> "Spec":
@@ -137,7 +138,7 @@ def payload_views(specs: Sequence[Spec], tensors: Mapping[str, object]) -> list[
         arr = to_numpy(tensors[s.name])
         if arr.nbytes != s.nbytes:
             raise LayoutError(f"tensor {s.name!r} has {arr.nbytes} bytes, spec says {s.nbytes}")
-        views.append(memoryview(arr).cast("B"))
+        views.append(arr.data.cast("B"))
     return views
 
 
@@ -175,89 +176,3 @@ def split(specs: Sequence[Spec], buffer: bytes | bytearray | memoryview) -> dict
         s.name: np.frombuffer(buffer, dtype=s.numpy_dtype, count=s.numel, offset=offs[i]).reshape(s.shape)
         for i, s in enumerate(specs)
     }
-
-
-# ---------------------------------------------------------------- fast chunk codec
-# PushChunk and PullChunk carry their bytes in field 2. On the wire a data chunk is
-# just tag 0x12, a varint length and the bytes, so building and parsing a protobuf
-# message per chunk (three copies of every byte) is avoidable: these functions
-# write and read that form directly and stay wire-compatible with any protobuf
-# implementation. Anything else (headers, or a peer's unusual but valid
-# encoding) goes through protobuf.
-_DATA_TAG = 0x12
-
-
-def varint(n: int) -> bytes:
-    """n as a protobuf varint (little-endian base-128)."""
-    out = bytearray()
-    while True:
-        b = n & 0x7F
-        n >>= 7
-        if n:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
-
-
-class Encoded:
-    """A message already serialized (e.g. once per released version for every puller):
-    encode_chunk sends its bytes as they are."""
-
-    __slots__ = ("data", "framed")
-
-    def __init__(self, data: bytes):
-        self.data = data
-        #: The same bytes framed for a socket session, built by the first session that writes
-        #: them: every worker of a released version gets the same answer, framed once.
-        self.framed: bytes | None = None
-
-
-def data_header(n: int) -> bytes:
-    """The bytes before a data chunk's payload of n bytes: the tag of the `data` field (2,
-    length-delimited) and the length. The same in PushChunk and SessionResponse (field 2)."""
-    return b"\x12" + varint(n)
-
-
-def data_length(head) -> tuple[int, int] | None:
-    """(payload length, header size) when `head` starts a data chunk; None otherwise."""
-    if head[:1] != b"\x12":
-        return None
-    n, shift, pos = 0, 0, 1
-    while pos < len(head) and pos <= 10:
-        b = head[pos]
-        pos += 1
-        n |= (b & 0x7F) << shift
-        shift += 7
-        if not b & 0x80:
-            return n, pos
-    return None
-
-
-def encode_chunk(item) -> bytes:
-    """Serializer for a stream of chunk messages: raw bytes/memoryview -> a data chunk."""
-    if isinstance(item, Encoded):
-        return item.data
-    if isinstance(item, (bytes, bytearray, memoryview)):
-        return b"".join((data_header(len(item)), item))
-    return item.SerializeToString()
-
-
-def chunk_decoder(message_cls):
-    """Deserializer: a plain data chunk -> memoryview of its bytes (no copy); else the message."""
-    def decode(data: bytes):
-        head = data_length(data[:11])
-        if head is not None and head[0] + head[1] == len(data):
-            return memoryview(data)[head[1]:]
-        return message_cls.FromString(data)
-
-    return decode
-
-
-def chunk_data(item) -> memoryview | None:
-    """The bytes of a decoded chunk (fast or protobuf form), or None for a header."""
-    if isinstance(item, memoryview):
-        return item
-    if item.WhichOneof("payload") == "data":
-        return memoryview(item.data)
-    return None
