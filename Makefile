@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TRAIN_ARGS ?=
 
-.PHONY: all venv system-packages train test test-docker test-netns test-deploy proto bench images report clean
+.PHONY: all venv system-packages train test test-docker test-netns test-deploy proto docs bench images report clean
 
 all: test
 
@@ -63,6 +63,10 @@ test-deploy: $(STAMP)
 proto: $(STAMP)
 	$(BIN)/python -m grpc_tools.protoc -Iproto --python_out=proto --grpc_python_out=proto \
 	  --pyi_out=proto proto/rlps/v1/parameter_server.proto
+
+# Regenerate docs/reference.md, every flag and metric (committed; a test checks it is current).
+docs: $(STAMP)
+	$(BIN)/python -m rlps.cli.reference > docs/reference.md
 
 bench: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[bench]'

@@ -23,6 +23,8 @@ from collections.abc import Callable, Container, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
+from rlps.server.rules import rule_options
+
 T = TypeVar("T")
 
 _TRUE = ("1", "true", "yes", "on")
@@ -118,13 +120,6 @@ def byte_size(text: str) -> int:
     value = int(_number(float, num) * _BYTE_UNITS[unit])
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1 byte, got {text!r}")
-    return value
-
-
-def fraction_below_half(text: str) -> float:
-    value = _number(float, text)
-    if not 0 <= value < 0.5:
-        raise argparse.ArgumentTypeError(f"must be in [0, 0.5), got {value:g}")
     return value
 
 
@@ -317,13 +312,8 @@ BARRIER = Group("barrier and aggregation", (
     Flag("--clip-norm", None, "scale each push down to this L2 norm (over its parameter tensors) before it is "
                               "folded; off when unset. Bounds what one lying worker can do under any rule",
          type=positive_float, metavar="C"),
-    Flag("--trim-fraction", 0.1, "trimmed-mean: per coordinate, drop this fraction beta of the largest and of "
-                                 "the smallest values (floor(beta k) each, at most (k-1)/2)",
-         type=fraction_below_half, metavar="BETA"),
-    Flag("--krum-f", 1, "krum: number of lying workers tolerated, f (needs --workers >= 2f + 3)",
-         type=nonneg_int, metavar="F"),
-    Flag("--krum-m", 1, "krum: average the m best-scored updates (multi-Krum; 1: plain Krum)",
-         type=positive_int, metavar="M"),
+    # Each rule's own options, as the rule declares them (server/rules.py: RuleOption).
+    *(Flag(o.flag, o.default, o.help, type=o.parse, metavar=o.metavar) for o in rule_options().values()),
     Flag("--max-buffer-bytes", 1 << 30, "memory the robust rules (median, trimmed-mean, krum) may use to hold a "
                                         "round's updates, k x model; e.g. 1GiB, 512MiB. A run that needs more is "
                                         "refused when its model's layout is set", type=byte_size, metavar="BYTES"),

@@ -9,6 +9,7 @@ import os
 
 from rlps.cli.flags import ASYNC, BARRIER, CHECKPOINTS, SERVER_TRANSPORT, CommandError, UsageError
 from rlps.server import errors
+from rlps.server.rules import rule_options
 from rlps.server.settings import ServerConfig, Settings
 
 
@@ -24,8 +25,8 @@ def settings_from(args: argparse.Namespace) -> Settings:
     return Settings(barrier_size=args.workers, min_workers=args.min_workers, barrier_timeout=args.barrier_timeout,
                     aggregator=args.aggregator, h=args.h, optimizer=args.optimizer, lr=args.lr, seed=args.seed,
                     header_timeout=args.header_timeout, shm=args.shm, staging_bytes=int(args.staging_mb * 2**20),
-                    clip_norm=args.clip_norm, trim_fraction=args.trim_fraction, krum_f=args.krum_f,
-                    krum_m=args.krum_m, max_buffer_bytes=args.max_buffer_bytes, sum_dtype=args.sum_dtype,
+                    clip_norm=args.clip_norm, rule_options={n: getattr(args, n) for n in rule_options()},
+                    max_buffer_bytes=args.max_buffer_bytes, sum_dtype=args.sum_dtype,
                     mode=getattr(args, "mode", None) or "sync", max_staleness=getattr(args, "max_staleness", None),
                     async_window=getattr(args, "async_window", None))
 

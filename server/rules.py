@@ -9,7 +9,9 @@ copies of the model, whatever the number of workers.
 
 A new rule is one small class: say what its score is and how the round's
 scores give (alpha, beta). Register it with @register("name"). Nothing in the
-barrier or the servicer changes.
+barrier or the servicer changes. A rule with options declares them (`options`,
+RuleOption): the server's flags, its Settings and the docs' flag table come from
+that declaration.
 
 The robust rules at the end of this file (coordinate-wise median, trimmed mean,
 Krum and multi-Krum) are not affine in one score: they need all k updates of a
@@ -25,9 +27,10 @@ l_i loss, n_i samples, g_i the pushed gradient (or parameters for FedAvg).
 
 from __future__ import annotations
 
+import argparse
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, ClassVar, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Mapping, Sequence
 
 import numpy as np
 
@@ -44,6 +47,38 @@ class Update:
     num_samples: int
 
 
+@dataclass(frozen=True)
+class RuleOption:
+    """One option of a rule: the keyword of its constructor (and the flag --name-with-dashes),
+    its default, what it means, and which values it takes."""
+
+    name: str
+    default: float | int
+    help: str
+    metavar: str
+    valid: Callable[[Any], bool]
+    #: What `valid` asks, for the messages ("in [0, 0.5)").
+    requirement: str
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+    def check(self, value: Any) -> None:
+        if not self.valid(value):
+            raise ValueError(f"{self.flag} must be {self.requirement}, got {value}")
+
+    def parse(self, text: str) -> float | int:
+        """The flag's argparse type: a number of the default's type, checked."""
+        try:
+            value = type(self.default)(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not self.valid(value):
+            raise argparse.ArgumentTypeError(f"must be {self.requirement}, got {value}")
+        return value
+
+
 class Rule(ABC):
     """An aggregation rule: sum_i w_i g_i with w_i = alpha * score(u_i) + beta."""
 
@@ -55,8 +90,11 @@ class Rule(ABC):
     update_kind: ClassVar[str] = "gradient"
     #: Not affine in one score: the round's updates are held whole (buffer.RoundBuffer).
     buffered: ClassVar[bool] = False
-    #: Keyword options the rule takes from the server's settings (make_rule passes only these).
-    options: ClassVar[tuple[str, ...]] = ()
+    #: The options the rule takes from the server's settings (make_rule passes only these).
+    options: ClassVar[tuple[RuleOption, ...]] = ()
+
+    def check_run(self, barrier_size: int) -> None:
+        """Refuse (ValueError) a run this rule cannot serve, e.g. too few workers for its options."""
 
     def score(self, u: Update) -> float:
         """The per-push scalar a_i the weights are affine in (0 for uniform rules)."""
@@ -84,14 +122,24 @@ def register(name: str) -> Callable[[type[Rule]], type[Rule]]:
     return deco
 
 
-def make_rule(name: str, **options) -> Rule:
+def rule_options() -> dict[str, RuleOption]:
+    """Every option any rule declares, by name (a name two rules share is declared once)."""
+    out: dict[str, RuleOption] = {}
+    for cls in RULES.values():
+        for o in cls.options:
+            out.setdefault(o.name, o)
+    return out
+
+
+def make_rule(name: str, **options: Any) -> Rule:
     """The rule called `name`, given the options it takes (the others are ignored, so the
-    server can pass all of its rule settings: trim_fraction, krum_f, krum_m)."""
+    server can pass all of its rule settings)."""
     try:
         cls = RULES[name]
     except KeyError:
         raise ValueError(f"unknown aggregator {name!r}; choose one of {', '.join(sorted(RULES))}") from None
-    return cls(**{k: v for k, v in options.items() if k in cls.options})
+    mine = {o.name for o in cls.options}
+    return cls(**{k: v for k, v in options.items() if k in mine})
 
 
 def _shares(scores: Sequence[float]) -> tuple[float, float]:
@@ -262,11 +310,12 @@ class TrimmedMean(_TrimmedBase):
     largest and the t smallest values and average the k - 2t others, beta = --trim-fraction
     in [0, 0.5). At least one value is kept: t <= floor((k - 1) / 2) (then: the median)."""
 
-    options = ("trim_fraction",)
+    options = (RuleOption("trim_fraction", 0.1, "trimmed-mean: per coordinate, drop this fraction beta of the "
+                          "largest and of the smallest values (floor(beta k) each, at most (k-1)/2)", "BETA",
+                          lambda v: 0.0 <= v < 0.5, "in [0, 0.5)"),)
 
     def __init__(self, trim_fraction: float = 0.1):
-        if not 0.0 <= trim_fraction < 0.5:
-            raise ValueError(f"--trim-fraction must be in [0, 0.5), got {trim_fraction}")
+        self.options[0].check(trim_fraction)
         self.trim_fraction = float(trim_fraction)
 
     def trimmed(self, k):
@@ -292,14 +341,24 @@ class Krum(Robust):
     most f = --krum-f liars among n > 2f + 2 workers. Multi-Krum (m = --krum-m > 1): the
     average of the m updates with the lowest scores. Ties go to the lower worker index."""
 
-    options = ("krum_f", "krum_m")
+    options = (RuleOption("krum_f", 1, "krum: number of lying workers tolerated, f (needs --workers >= 2f + 3)",
+                          "F", lambda v: v >= 0, "0 or more"),
+               RuleOption("krum_m", 1, "krum: average the m best-scored updates (multi-Krum; 1: plain Krum)", "M",
+                          lambda v: v >= 1, "at least 1"))
 
     def __init__(self, krum_f: int = 1, krum_m: int = 1):
-        if krum_f < 0:
-            raise ValueError(f"--krum-f must be 0 or more, got {krum_f}")
-        if krum_m < 1:
-            raise ValueError(f"--krum-m must be at least 1, got {krum_m}")
+        for option, value in zip(self.options, (krum_f, krum_m)):
+            option.check(value)
         self.f, self.m = int(krum_f), int(krum_m)
+
+    def check_run(self, barrier_size: int) -> None:
+        if barrier_size < 2 * self.f + 3:
+            raise ValueError(
+                f"krum with --krum-f {self.f} needs --workers >= {2 * self.f + 3} (n > 2f + 2, Blanchard et al. "
+                f"2017); got --workers {barrier_size}: add workers or lower --krum-f")
+        if self.m > barrier_size - self.f:
+            raise ValueError(f"--krum-m {self.m} would average liars in: at most --workers - --krum-f "
+                             f"= {barrier_size - self.f}")
 
     def select(self, d2: np.ndarray) -> np.ndarray:
         """Positions (into the round's pushes) of the m best-scored updates, best first."""

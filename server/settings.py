@@ -8,9 +8,10 @@ it imports the server).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
-from rlps.server.rules import make_rule
+from rlps.server.rules import make_rule, rule_options
 
 #: The server optimizers (``--optimizer``; server/model.py builds them).
 OPTIMIZERS = ("adam", "sgd")
@@ -36,11 +37,9 @@ class Settings:
     staging_bytes: int = 64 << 20
     #: Scale every push down to this L2 norm (over its PARAMETER tensors) before it is folded.
     clip_norm: float | None = None
-    #: trimmed-mean: the fraction of values dropped at each end, per coordinate.
-    trim_fraction: float = 0.1
-    #: krum: the number of liars tolerated, and multi-Krum's m (1: plain Krum).
-    krum_f: int = 1
-    krum_m: int = 1
+    #: The rules' options by name (server/rules.py declares them: trim_fraction, krum_f,
+    #: krum_m, ...); the ones not given take their declared defaults.
+    rule_options: dict[str, Any] = field(default_factory=dict)
     #: The most memory a buffered rule (median, trimmed-mean, krum) may hold for a round's
     #: updates (k rows of the model). 1 GiB: 8 workers of a 32M-parameter float32 model,
     #: or 300 of the 750k "large" network, yet an OOM-safe bound on a small server host.
@@ -71,7 +70,13 @@ class Settings:
             raise ValueError(f"--max-staleness must be 0 or more, got {self.max_staleness}")
         if self.async_window is not None and self.async_window < 1:
             raise ValueError(f"--async-window must be at least 1, got {self.async_window}")
+        declared = rule_options()
+        for name, value in self.rule_options.items():
+            if name not in declared:
+                raise ValueError(f"unknown rule option {name!r}; the rules take {', '.join(sorted(declared))}")
+            declared[name].check(value)
         rule = make_rule(self.aggregator, **self.rule_options)  # fail early on an unknown rule or option
+        rule.check_run(self.barrier_size)
         if self.mode == "async":
             if rule.buffered:
                 raise ValueError(
@@ -90,19 +95,6 @@ class Settings:
             raise ValueError("--max-buffer-bytes must be at least 1")
         if self.sum_dtype not in ("auto", "float64"):
             raise ValueError(f"--sum-dtype must be auto or float64, got {self.sum_dtype!r}")
-        if self.aggregator == "krum":
-            if self.barrier_size < 2 * self.krum_f + 3:
-                raise ValueError(
-                    f"krum with --krum-f {self.krum_f} needs --workers >= {2 * self.krum_f + 3} "
-                    f"(n > 2f + 2, Blanchard et al. 2017); got --workers {self.barrier_size}: add workers or "
-                    f"lower --krum-f")
-            if self.krum_m > self.barrier_size - self.krum_f:
-                raise ValueError(f"--krum-m {self.krum_m} would average liars in: at most --workers - --krum-f "
-                                 f"= {self.barrier_size - self.krum_f}")
-
-    @property
-    def rule_options(self) -> dict:
-        return {"trim_fraction": self.trim_fraction, "krum_f": self.krum_f, "krum_m": self.krum_m}
 
     @property
     def effective_h(self) -> float:

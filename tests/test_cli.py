@@ -274,3 +274,30 @@ def test_train_whose_server_cannot_start_stops_its_workers(tmp_path):
         if b"worker" in argv and b"918273" in argv:
             left.append(cmdline.parent.name)
     assert not left, left
+
+
+def test_rule_options_become_server_flags_and_settings():
+    """Each rule's declared options (server/rules.py) are `rlps server` flags with their declared
+    default, help and check, and reach Settings.rule_options."""
+    from rlps.cli import build_parser, command_actions
+    from rlps.server.cli import settings_from
+    from rlps.server.rules import rule_options
+
+    declared = rule_options()
+    assert {"trim_fraction", "krum_f", "krum_m"} <= set(declared)
+    parser, _ = build_parser(["server"], "server")
+    flags = {a.option_strings[0]: a for a in command_actions(parser, "server") if a.option_strings}
+    for o in declared.values():
+        assert flags[o.flag].default == o.default and o.help in flags[o.flag].help
+    args = parser.parse_args(["server", "--aggregator", "krum", "--workers", "3", "--krum-f", "0"])
+    assert settings_from(args).rule_options == {**{n: o.default for n, o in declared.items()}, "krum_f": 0}
+    out = rlps("server", "--trim-fraction", "0.7")
+    assert out.returncode == 2 and "--trim-fraction: must be in [0, 0.5), got 0.7" in out.stderr
+
+
+def test_the_flag_and_metric_reference_is_current():
+    """docs/reference.md is generated from the parsers and the metrics' registries (make docs)."""
+    from rlps.cli.reference import generate
+
+    committed = (Path(__file__).resolve().parents[1] / "docs" / "reference.md").read_text()
+    assert generate() == committed, "docs/reference.md is stale: run make docs"

@@ -192,16 +192,16 @@ def test_buffer_memory_bound():
 
 def test_settings_refuse_what_cannot_work():
     with pytest.raises(ValueError, match=r"needs --workers >= 5"):
-        Settings(barrier_size=4, aggregator="krum", krum_f=1)
-    Settings(barrier_size=3, aggregator="krum", krum_f=0)
+        Settings(barrier_size=4, aggregator="krum", rule_options={"krum_f": 1})
+    Settings(barrier_size=3, aggregator="krum", rule_options={"krum_f": 0})
     with pytest.raises(ValueError, match="krum-m"):
-        Settings(barrier_size=5, aggregator="krum", krum_f=1, krum_m=5)
+        Settings(barrier_size=5, aggregator="krum", rule_options={"krum_f": 1, "krum_m": 5})
     with pytest.raises(ValueError, match="clip-norm"):
         Settings(aggregator="fedavg", clip_norm=1.0)
     with pytest.raises(ValueError, match="clip-norm"):
         Settings(aggregator="sum", clip_norm=0.0)
     with pytest.raises(ValueError, match="trim-fraction"):
-        Settings(aggregator="trimmed-mean", trim_fraction=0.5)
+        Settings(aggregator="trimmed-mean", rule_options={"trim_fraction": 0.5})
 
 
 # --------------------------------------------------------------------------- through the server
@@ -232,7 +232,7 @@ def read_log(path):
 def test_robust_rules_through_the_server(make_server, tmp_path, rule, opts, k):
     """SGD with lr 1: each round moves the weights by exactly minus the aggregate."""
     log = tmp_path / "rounds.jsonl"
-    s = make_server(workers=k, aggregator=rule, optimizer="sgd", lr=1.0, round_log=str(log), **opts)
+    s = make_server(workers=k, aggregator=rule, optimizer="sgd", lr=1.0, round_log=str(log), rule_options=opts)
     init = model()
     cs = clients(s, k, init)
     rng = np.random.default_rng(k)
@@ -273,7 +273,8 @@ def test_robust_rules_through_the_server(make_server, tmp_path, rule, opts, k):
 def test_krum_with_fewer_pushes_than_it_needs(make_server, tmp_path, k):
     """A round closed by the timeout with k = 1 or 2 pushes still merges: one neighbour at least,
     ties to the lower index."""
-    s = make_server(workers=3, aggregator="krum", krum_f=0, optimizer="sgd", lr=1.0, barrier_timeout=0.4,
+    s = make_server(workers=3, aggregator="krum", rule_options={"krum_f": 0}, optimizer="sgd", lr=1.0,
+                    barrier_timeout=0.4,
                     round_log=str(tmp_path / "r.jsonl"))
     init = model()
     cs = clients(s, 3, init)
@@ -387,7 +388,7 @@ def run_with_a_liar(make_server, aggregator: str, max_rounds: int, liar: int = 2
                     **opts) -> tuple[list[float], float]:
     """n in-process PPO workers on CartPole, worker `liar` lying; stops at a mean reward >= 195 over
     the last 5 rollouts. Returns (rollout mean rewards, seconds)."""
-    s = make_server(workers=n, aggregator=aggregator, seed=seed, barrier_timeout=120, **opts)
+    s = make_server(workers=n, aggregator=aggregator, seed=seed, barrier_timeout=120, rule_options=opts)
     stop = threading.Event()
     rewards: list[float] = []
 
