@@ -483,6 +483,9 @@ def client_variants(session: str, extra: dict) -> list[tuple[str, dict]]:
             out.append(("shm-grpc", {**base, "shm": True, "local_session": False}))
         if "tcp_session" in params:  # tcp with the session on the gRPC stream instead of the TCP session port
             out.insert(1, ("tcp-grpc", {**base, "shm": False, "tcp_session": False}))
+        # The README's custom worker: the client as it comes (no options), and its loop, which
+        # holds the last weights while it exchanges for the next (--variants readme,shm,readme-again).
+        out += [("readme", {**extra, "hold_last": True}), ("readme-again", {**extra, "hold_last": True})]
         return out
     return [("default", base)]
 
@@ -492,6 +495,8 @@ def _rlps_worker(address: str, i: int, p: int, total: int, kwargs: dict, out, go
         from rlps import ParameterServerClient
 
         grad = tensors(p, 1e-4 * (i + 1))
+        kwargs = dict(kwargs)
+        hold = kwargs.pop("hold_last", False)
         c = ParameterServerClient(address, name=f"bench-{i}", **kwargs)
         exchange = getattr(c, "exchange", None)
         init = tensors(p, 0.0)
@@ -515,7 +520,8 @@ def _rlps_worker(address: str, i: int, p: int, total: int, kwargs: dict, out, go
             if w.version != v + 1:
                 raise RuntimeError(f"worker {i}: pushed for {v}, got version {w.version}")
             v = w.version
-            w = None  # noqa: F841 - hold only one copy of the weights
+            if not hold:
+                w = None  # noqa: F841 - hold only one copy of the weights
             start.append(t0)
             done.append(t1)
         out.put(("done", i, start, done, peak_rss_bytes()))
@@ -1092,6 +1098,9 @@ def main() -> None:
                     help="pass session= to the rlps client when it accepts it (default: its own default)")
     ap.add_argument("--client-kwargs", type=json.loads, default={}, metavar="JSON",
                     help='more keyword arguments for every rlps client, e.g. \'{"recycle": true}\'')
+    ap.add_argument("--variants", default="tcp,tcp-grpc,shm,shm-grpc",
+                    help="rlps client variants, in this order (also: readme, readme-again: the README's "
+                         "custom worker, the client without options)")
     ap.add_argument("--quick", action="store_true", help="9k and 750k, k = 2,4, 20 rounds (~2 min)")
     ap.add_argument("--mem-budget-gb", type=float, help="skip cells estimated above this (default: 85%% of "
                                                         "MemAvailable less 1 GB, at each cell)")
@@ -1127,6 +1136,13 @@ def main() -> None:
     if bad:
         ap.error(f"unknown systems {sorted(bad)}")
     variants = client_variants(a.session, a.client_kwargs) if "rlps" in systems else []
+    chosen = [v.strip() for v in a.variants.split(",") if v.strip()]
+    unknown = set(chosen) - {v for v, _ in variants}
+    if [v for v, _ in variants] == ["default"]:  # an older client: its one variant
+        chosen, unknown = ["default"], set()
+    if unknown:
+        ap.error(f"unknown variants {sorted(unknown)}: {', '.join(v for v, _ in variants)}")
+    variants = sorted((x for x in variants if x[0] in chosen), key=lambda x: chosen.index(x[0]))
     rlps_labels = [f"rlps {v}" if v != "default" else "rlps" for v, _ in variants]
     labels = [*rlps_labels, *(["ray"] if "ray" in systems else []), *(["gloo"] if "gloo" in systems else [])]
 

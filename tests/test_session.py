@@ -568,3 +568,30 @@ def test_a_push_framed_with_its_data_is_the_message_protobuf_writes(field, sizes
     getattr(want, field).data = b"".join(views)
     assert pb.SessionRequest.FromString(wire[FRAME.size:]) == want
     assert not header.data  # the caller's header is left as it was
+
+
+@pytest.mark.parametrize("path", ["session+tcp", "session+shm", "unary"])
+def test_default_pulls_reuse_only_buffers_nothing_refers_to(make_server, path):
+    """The default client reuses the memory of a pull whose arrays are all gone (the README's
+    loop runs on two or three buffers, no allocation a round) and never the memory of weights
+    still held: a kept Weights stays as it was, whatever is pulled after it."""
+    s = make_server(workers=1, aggregator="sum", optimizer="sgd", lr=1.0)
+    init = model(sizes=((256, 64),))
+    (c,) = clients(s, 1, init, **PATHS[path])
+    g = {k: np.ones_like(v) for k, v in init.items()}
+
+    weights = c.pull(0)
+    kept, kept_copy = weights, weights.tensors["t0"].copy()
+    for _ in range(12):  # the README's loop: the last weights are held during the exchange
+        weights = c.exchange(weights.version, g, loss=1.0)
+    want = init["t0"].copy()
+    for _ in range(12):
+        want -= np.float32(1.0)  # sgd at lr 1, one round at a time in float32
+    assert weights.version == 12
+    np.testing.assert_array_equal(weights.tensors["t0"], want)
+    np.testing.assert_array_equal(kept.tensors["t0"], kept_copy)  # never written over
+    assert c.pull_allocations <= 3, c.pull_allocations  # the loop reused its buffers
+    held = [c.pull(0) for _ in range(3)]  # weights held at once: each in memory of its own
+    assert not any(np.shares_memory(a.tensors["t0"], b.tensors["t0"]) for a in held for b in held if a is not b)
+    assert not any(np.shares_memory(w.tensors["t0"], kept.tensors["t0"]) for w in held)
+    c.close()

@@ -54,9 +54,12 @@ class ParameterServerClient:
         off: PushGradient and PullWeights only.
     shm: negotiate same-host shared memory at Join (tensors then skip the byte stream);
         falls back to the byte stream by itself. Also off with RLPS_SHM=0.
-    recycle: pulled arrays live in two buffers that the pulls take in turn, so a
-        pull allocates nothing; a Weights' arrays are then overwritten by the
-        next-but-one pull (copy them, or load them into a model, before that).
+    By default a pull lands in the memory of an earlier pull that nothing refers to any more
+    (no array of those weights is alive), else in new memory: weights a caller holds are
+    never written over, and a loop that drops them allocates nothing a round.
+    recycle: pulled arrays live in two buffers that the pulls take in turn, whatever refers
+        to them; a Weights' arrays are then overwritten by the next-but-one pull (copy them,
+        or load them into a model, before that).
     zero_copy: weights that come through shared memory are read-only views of the
         server's slot, not copies (the pull copies nothing; loading them into a model is
         then the only copy). The server reuses a slot two releases later: a synchronous
@@ -120,6 +123,12 @@ class ParameterServerClient:
         """Whether tensors travel through same-host shared memory now (negotiated at Join, and
         off after the server could not use this client's segment)."""
         return self._payloads.shm_ok
+
+    @property
+    def pull_allocations(self) -> int:
+        """How many pulls allocated memory for their weights; the others reused the memory of
+        an earlier pull that nothing referred to any more."""
+        return self._payloads.allocated
 
     # ----------------------------------------------------------- transports
     def _connect(self) -> None:

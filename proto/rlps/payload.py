@@ -5,13 +5,16 @@ one of three encodings: a handle to the client's shared-memory segment (same hos
 bytes inside the header (small pushes on a session), or data chunks after it. `encoding`
 decides which, in one place; `session_messages` and `unary_messages` write it.
 
-A pull's bytes land in a fresh buffer, or with `recycle` in the older of two kept ones; from
-shared memory they are copied out of the server's slot, or with `zero_copy` viewed in place.
+A pull's bytes land in a buffer of an earlier pull that nothing refers to any more (no array
+of it is alive: reusing it cannot change weights anyone holds), else in a new one; with
+`recycle`, in the older of two kept ones whatever refers to it. From shared memory they are
+copied out of the server's slot, or with `zero_copy` viewed in place.
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Mapping, Sequence
@@ -86,6 +89,13 @@ def unary_messages(header: pb.PushHeader, views: list[memoryview],
         yield from iter_chunks(views, chunk_bytes)
 
 
+#: Buffers a client keeps for reuse: the README's loop holds the last weights during the next
+#: exchange, so two serve it without allocating.
+KEPT = 3
+#: sys.getrefcount of a kept buffer nothing else refers to (the list and the call's argument).
+UNREFERENCED = 2
+
+
 class Payloads:
     """The client's push headers, push segment, pull buffers and attached server slots."""
 
@@ -101,6 +111,9 @@ class Payloads:
         self._segment: shm.Segment | None = None
         self._attached: shm.Attached | None = None
         self._buffers: list[bytearray] = []
+        self._buffers_lock = threading.Lock()  # two pulls of two threads never take one buffer
+        #: Buffers the pulls allocated (the others reused a kept one).
+        self.allocated = 0
 
     # ----------------------------------------------------------- push
     def header(self, worker_id: str, version: int, specs: list[Spec], views: list[memoryview], *,
@@ -190,15 +203,28 @@ class Payloads:
         return self.weights(header, buf)
 
     def buffer(self, nbytes: int) -> bytearray:
-        """Where a pull lands: a fresh buffer, or (recycle) the older of two kept ones."""
-        if not self.recycle:
-            return bytearray(nbytes)
-        self._buffers = [b for b in self._buffers if len(b) == nbytes]
-        if len(self._buffers) < 2:
-            self._buffers.append(bytearray(nbytes))
-        else:
-            self._buffers.append(self._buffers.pop(0))
-        return self._buffers[-1]
+        """Where a pull lands. A kept buffer that nothing else refers to (every array and view of
+        it is gone) is reused: its pages are mapped already, where a new one costs a page fault
+        per 4 KiB. Else a new one, kept for later (at most KEPT). With `recycle`, the older of
+        two kept ones, whatever still refers to it."""
+        with self._buffers_lock:
+            self._buffers = [b for b in self._buffers if len(b) == nbytes]
+            if self.recycle:
+                if len(self._buffers) < 2:
+                    self.allocated += 1
+                    self._buffers.append(bytearray(nbytes))
+                else:
+                    self._buffers.append(self._buffers.pop(0))
+                return self._buffers[-1]
+            for i in range(len(self._buffers)):
+                # Referred to by the list and getrefcount's argument only: no array of it is alive.
+                if sys.getrefcount(self._buffers[i]) == UNREFERENCED:
+                    self._buffers.append(self._buffers.pop(i))
+                    return self._buffers[-1]
+            fresh = bytearray(nbytes)
+            self.allocated += 1
+            self._buffers = [*self._buffers[-(KEPT - 1):], fresh]
+            return fresh
 
     def weights(self, header: pb.PullHeader, buf: bytearray | bytes) -> Weights:
         return Weights(header.version, split(self.specs_of(header), buf))

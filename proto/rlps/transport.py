@@ -138,8 +138,10 @@ class SessionTransport:
         """The weights a header announces: inline, from shared memory, or the data messages after it."""
         p = self._payloads
         data = header.data if header.total_bytes else b""  # each read of the field is a copy
-        if data:
-            return p.weights(header, bytearray(data))  # writable arrays, like every pull
+        if data:  # inline: copied into a pull buffer (writable arrays, like every pull)
+            buf = p.buffer(len(data))
+            buf[:] = data
+            return p.weights(header, buf)
         if header.HasField("shm"):
             got = p.read_shm(header)
             if got is not None:
