@@ -196,8 +196,11 @@ class ParameterServerClient:
             log.info("%s: taking the next transport", e.details if gone != "stream" else
                      "server has no Session call")
             self._skip.add(gone)
-            if self.transport == gone:
-                self._drop_transport()
+            if self.transport == gone and self._lock.acquire(blocking=False):  # not under another thread
+                try:
+                    self._drop_transport()
+                finally:
+                    self._lock.release()
             return True
         if e.reason in ("shm_unavailable", "shm_not_negotiated") and self._payloads.shm_ok:
             self._payloads.shm_off(f"server cannot map this worker's segment ({e.details})")
