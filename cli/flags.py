@@ -308,7 +308,7 @@ BARRIER = Group("barrier and aggregation", (
                                   "for same-host workers (a round's control messages skip gRPC; a worker "
                                   "that cannot connect uses the Session call)"),
     Flag("--staging-mb", 64.0, "memory for pushes streaming in at once (at least two of them); the rest wait "
-                               "in HTTP/2 flow control", type=positive_float),
+                               "unread in their HTTP/2 flow-control windows or socket buffers", type=positive_float),
     Flag("--clip-norm", None, "scale each push down to this L2 norm (over its parameter tensors) before it is "
                               "folded; off when unset. Bounds what one lying worker can do under any rule",
          type=positive_float, metavar="C"),

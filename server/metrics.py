@@ -80,10 +80,11 @@ class ServerMetrics:
         self.optimizer_step = Histogram(
             "rlps_optimizer_step_seconds", "Merge plus optimizer step at the barrier.", buckets=_SECONDS, registry=r)
         self.grpc_requests = Counter(
-            "rlps_grpc_requests_total", "gRPC calls handled, by method and status code.", ["method", "code"],
+            "rlps_grpc_requests_total", "Calls handled by method and status code: gRPC calls, and each push and "
+            "pull of a session (the gRPC Session stream or a socket session).", ["method", "code"],
             registry=r)
         self.grpc_latency = Histogram(
-            "rlps_grpc_request_duration_seconds", "gRPC call latency by method.", ["method"], buckets=_SECONDS,
+            "rlps_grpc_request_duration_seconds", "Latency by method, counted as rlps_grpc_requests_total is.", ["method"], buckets=_SECONDS,
             registry=r)
         self.checkpoint_seconds = Histogram(
             "rlps_checkpoint_write_seconds", "Time to write one checkpoint.", buckets=_SECONDS, registry=r)
