@@ -464,13 +464,9 @@ def ll_nets_grid() -> Grid:
                 note=ll_nets_grid.__doc__ or "")
 
 
-#: Budgets of the ``others`` preset in env steps, from measured per-env-step costs so that
-#: the whole block fits about 4 hours on an idle 2-core machine, a third of it per
-#: environment. Measured CPU cost of a run (`rlps experiment --estimate`, 2 workers, Baseline-sum,
-#: 11- and 201-round runs on 2026-12-15): start-up 7 / 9.4 / 7.5 s plus 0.268 / 0.102 / 0.488 ms
-#: per env step (BipedalWalker / HalfCheetah / HumanoidStandup). Per run at these budgets:
-#: 195 / 193 / 300 s of CPU; 25 x 195 + 25 x 193 + 15 x 300 = 14,200 s = 3.9 h, an upper bound of
-#: the wall time on an idle machine (a run uses both cores). Details: docs/results/budgets.md.
+#: Budgets of the ``others`` preset in env steps: the whole block fits about 4 hours on an idle
+#: 2-core machine, a third of it per environment (the measured per-env-step costs and the sum:
+#: docs/results/budgets.md).
 OTHERS_STEPS = {"BipedalWalker-v3": 700_000, "HalfCheetah-v5": 1_800_000, "HumanoidStandup-v5": 600_000}
 OTHERS_SEEDS = {"BipedalWalker-v3": 5, "HalfCheetah-v5": 5, "HumanoidStandup-v5": 3}
 

@@ -6,7 +6,7 @@ at least 2 episodes and 2,000 steps, K = 10 full-batch epochs, the server's Adam
 
 ``--preset tuned`` (``rlps train``'s default) picks the family of ``--env`` below. Each
 starts from the RL Baselines3 Zoo's published PPO hyperparameters (``hyperparams/ppo.yml``
-of DLR-RM/rl-baselines3-zoo, commit 22e3ff2, read 2026-12-22) and maps them onto this
+of DLR-RM/rl-baselines3-zoo at commit 22e3ff2) and maps them onto this
 design: the run steps ``envs`` environments for ``n_steps`` each (the rollout), every
 minibatch is one round at the barrier, and ``rlps train --workers k`` splits the
 environments and the rollout over the k workers (``Preset.split``), each worker cutting
