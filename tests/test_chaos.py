@@ -1,4 +1,4 @@
-"""Chaos soak, short version (issue 9, part 2): bench/chaos.py for 150 s.
+"""Chaos soak, short version (issue 9, part 2): tests/harness/chaos.py for 150 s.
 
 One real CartPole run (server + 4 `rlps worker` processes) with >= 10 worker kill -9s,
 1 server kill -9 (restarted with --resume on the same port) and 1 SIGSTOP stall longer
@@ -23,8 +23,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-import chaos  # noqa: E402
+from harness import chaos  # noqa: E402
 
 SECONDS = 150
 INTERVAL = 10
@@ -39,7 +38,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(SECONDS + 240)]
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("chaos")
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, str(ROOT / "bench" / "chaos.py"), *ARGS, "--out", str(out)],
+    p = subprocess.run([sys.executable, str(ROOT / "tests" / "harness" / "chaos.py"), *ARGS, "--out", str(out)],
                        capture_output=True, text=True, timeout=SECONDS + 200, cwd=ROOT)
     took = time.monotonic() - t0
     assert p.stdout.strip(), p.stderr[-3000:]
@@ -191,7 +190,7 @@ def test_children_die_with_the_harness(tmp_path):
     code = ("import subprocess, sys, time; sys.path.insert(0, sys.argv[1]); import chaos; "
             "p = subprocess.Popen(chaos.with_parent([sys.executable, '-c', 'import time; time.sleep(60)'])); "
             f"open({str(marker)!r}, 'w').write(str(p.pid)); time.sleep(60)")
-    parent = subprocess.Popen([sys.executable, "-c", code, str(ROOT / "bench")])
+    parent = subprocess.Popen([sys.executable, "-c", code, str(ROOT / "tests" / "harness")])
     try:
         deadline = time.monotonic() + 20
         while not (marker.exists() and marker.read_text()) and time.monotonic() < deadline:

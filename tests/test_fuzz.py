@@ -1,18 +1,16 @@
-"""Stateful fuzzing of a real server (issue 9, part 1): hypothesis drives bench/fuzz.py's Harness.
+"""Stateful fuzzing of a real server (issue 9, part 1): hypothesis drives tests/harness/fuzz.py's Harness.
 
 The harness checks every invariant after every step (documented status codes within the
 deadline, SERVING, version == closed rounds, weights == shadow model, no push lost or counted
-twice); see bench/fuzz.py. Budget: about a minute in total, seeded, no example database.
-The long run is `bench/fuzz.py --calls 10000` (docs/reliability.md).
+twice); see tests/harness/fuzz.py. Budget: about a minute in total, seeded, no example database.
+The long run is `tests/harness/fuzz.py --calls 10000` (docs/reliability.md).
 """
 
 from __future__ import annotations
 
-import sys
 import tempfile
 import threading
 import time
-from pathlib import Path
 
 import grpc
 import numpy as np
@@ -21,8 +19,7 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule, run_state_machine_as_test
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-import fuzz  # noqa: E402
+from harness import fuzz  # noqa: E402
 
 from rlps import ParameterServerClient  # noqa: E402
 from rlps.v1 import parameter_server_pb2 as pb  # noqa: E402
@@ -257,7 +254,7 @@ def test_a_push_cut_short_by_an_oversized_message_is_refused_and_changes_nothing
     """Header, half the data, then a message over gRPC's receive limit: gRPC core fails the
     call with RESOURCE_EXHAUSTED and the server's handler sees its request stream simply end,
     so the server refuses the push as wrong_length (counted in rlps_rejected_requests_total)
-    while the client sees RESOURCE_EXHAUSTED. This is why bench/fuzz.py's long run counted
+    while the client sees RESOURCE_EXHAUSTED. This is why tests/harness/fuzz.py's long run counted
     more wrong_length refusals on the server than its clients saw (docs/reliability.md). The
     push is not counted and the weights do not change."""
     s, ch = token_server

@@ -1,4 +1,4 @@
-"""A short load run of one `rlps server` (bench/load.py; docs/load.md has the long runs).
+"""A short load run of one `rlps server` (tests/harness/load.py; docs/load.md has the long runs).
 
 64 grpc.aio workers in 2 processes against a real server process, a 1M-parameter float32
 model (4 MB), sum rule, sgd: a 30 s soak in which every round must have all 64 pushes, then
@@ -20,14 +20,12 @@ slope of a leak-free server measured -73 to +184 MiB/min (the last on a loaded C
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-import load  # noqa: E402
+from harness import load  # noqa: E402
 
 WORKERS = 64
 SLOPE_LIMIT = 220.0  # MiB per minute: leak-free full-suite runs measured up to 200; a 4 MB leak a round is ~240

@@ -30,8 +30,7 @@ import pytest
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(300)]
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from chaos import ip  # noqa: E402  (one helper for `ip`, shared with the chaos soak's link cuts)
+from harness.chaos import ip  # noqa: E402  (one helper for `ip`, shared with the chaos soak's link cuts)
 
 RLPS = str(Path(sys.executable).with_name("rlps"))
 BARRIER_TIMEOUT = 5.0

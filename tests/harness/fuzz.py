@@ -20,7 +20,7 @@ checks the invariants:
 `tests/test_fuzz.py` wraps the same actions in a hypothesis RuleBasedStateMachine; run as a
 script this file is the long run:
 
-    .venv/bin/python bench/fuzz.py --calls 10000 --out bench/results/fuzz.json
+    .venv/bin/python tests/harness/fuzz.py --calls 10000 --out bench/results/fuzz.json
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Load test of one `rlps server`: a soak of many workers, and churn (issue 9, part 3).
 
-    .venv/bin/python bench/load.py --workers 256 --seconds 600 --out soak.json           # soak
-    .venv/bin/python bench/load.py --workers 256 --seconds 300 --churn --out churn.json  # churn
+    .venv/bin/python tests/harness/load.py --workers 256 --seconds 600 --out soak.json           # soak
+    .venv/bin/python tests/harness/load.py --workers 256 --seconds 300 --churn --out churn.json  # churn
 
 The server runs as its own process (`rlps server --port 0 --aggregator sum --optimizer sgd
 --round-log ...`, port read from its "listening on HOST:PORT" line). The workers are

@@ -50,7 +50,7 @@ any violation. Everything it starts runs in its own session with
 PR_SET_PDEATHSIG=SIGKILL and is stopped in a `finally` (Ctrl-C, SIGTERM,
 exceptions); it signals only the PIDs it started.
 
-    .venv/bin/python bench/chaos.py --seconds 300 --seed 0 --out /tmp/chaos
+    .venv/bin/python tests/harness/chaos.py --seconds 300 --seed 0 --out /tmp/chaos
 """
 
 from __future__ import annotations
