@@ -12,6 +12,7 @@ import os
 import sys
 
 from rlps.cli import COMMANDS, build_parser, command_actions
+from rlps.cli.flags import one_line
 
 HEADER = """# Reference: flags and metrics
 
@@ -24,7 +25,7 @@ presets of `rlps train` and `rlps worker` change some defaults per environment f
 
 
 def _cell(text: str) -> str:
-    return " ".join(str(text).split()).replace("|", "\\|")
+    return one_line(text).replace("|", "\\|")
 
 
 def _default(a: argparse.Action) -> str:
@@ -36,19 +37,23 @@ def _default(a: argparse.Action) -> str:
 
 
 def flags_section(cmd: str) -> list[str]:
+    from rlps.experiments.markdown import md_table
+
     parser, _ = build_parser([cmd], cmd)
-    lines = [f"## `rlps {cmd}`", "", _cell(COMMANDS[cmd][1]) + ".", "", "| flag | default | meaning |", "|---|---|---|"]
+    rows = []
     for a in command_actions(parser, cmd):
         if not a.option_strings or a.help is argparse.SUPPRESS or a.dest == "help":
             continue
         names = ", ".join(f"`{o}`" for o in a.option_strings)
         if a.choices:
             names += " " + "/".join(str(c) for c in a.choices)
-        lines.append(f"| {names} | {_default(a)} | {_cell(a.help or '')} |")
-    return lines + [""]
+        rows.append((names, _default(a), _cell(a.help or "")))
+    return [f"## `rlps {cmd}`", "", _cell(COMMANDS[cmd][1]) + ".", "",
+            md_table(("flag", "default", "meaning"), rows), ""]
 
 
 def metrics_section() -> list[str]:
+    from rlps.experiments.markdown import md_table
     from rlps.server.metrics import ServerMetrics
     from rlps.worker.worker import WorkerMetrics
 
@@ -58,13 +63,13 @@ def metrics_section() -> list[str]:
         # A labelled metric has no samples until it is used: its label names come from the metric
         # object (prometheus_client keeps them in _labelnames).
         labels = {getattr(m, "_name", ""): tuple(getattr(m, "_labelnames", ())) for m in vars(holder).values()}
-        lines += [f"### {title}", "", "| metric | type | labels | meaning |", "|---|---|---|---|"]
+        rows = []
         for family in sorted(holder.registry.collect(), key=lambda f: f.name):
             name = family.name + ("_total" if family.type == "counter" else "")
             names = labels.get(family.name) or sorted({k for s in family.samples for k in s.labels
                                                        if k not in ("le", "quantile")})
-            lines.append(f"| `{name}` | {family.type} | {', '.join(names)} | {_cell(family.documentation)} |")
-        lines.append("")
+            rows.append((f"`{name}`", family.type, ", ".join(names), _cell(family.documentation)))
+        lines += [f"### {title}", "", md_table(("metric", "type", "labels", "meaning"), rows), ""]
     return lines
 
 
